@@ -1,0 +1,42 @@
+# One entry point for setup, tests, demo, benchmarks and evaluation.
+# Every target sets itself up: a fresh clone needs only `make demo` or `make test`.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+export TOKENIZERS_PARALLELISM := false
+
+.PHONY: setup test demo bench eval lint clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 1; }
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch is pinned and installed first so nothing can pull a CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check shared services tests
+	$(BIN)/python -m pytest -q
+
+demo: $(STAMP)
+	$(BIN)/goalvlm demo --out runs/demo
+
+bench: $(STAMP)
+	$(BIN)/goalvlm bench --json
+
+eval: $(STAMP)
+	$(BIN)/goalvlm eval --split val --episodes 50 --agents 2 --workers 2 --out runs/val-goalvlm-n2
+
+lint: $(STAMP)
+	$(BIN)/ruff check shared services tests
+	$(BIN)/ruff format --check shared services tests
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,61 @@
+"""``goalvlm bench [--json] [--only NAME ...]``: run every benchmark module on one core."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import json
+import os
+import pkgutil
+import sys
+import traceback
+
+
+def _pin_one_core() -> None:
+    # the floors in the issues are per core; pin before numpy/torch spin up thread pools
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    if hasattr(os, "sched_setaffinity"):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="goalvlm bench", description=__doc__)
+    parser.add_argument("--json", action="store_true", help="print only the JSON object")
+    parser.add_argument("--only", nargs="*", default=None, help="benchmark names (or module names) to run")
+    args = parser.parse_args(argv)
+    _pin_one_core()
+
+    import goalvlm.benchmarks as pkg
+
+    results: dict[str, object] = {}
+    errors: dict[str, str] = {}
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"goalvlm.benchmarks.{info.name}")
+        for name, fn in getattr(module, "BENCHMARKS", {}).items():
+            if args.only and name not in args.only and info.name not in args.only:
+                continue
+            if not args.json:
+                print(f"running {name} ...", file=sys.stderr)
+            try:
+                results.update(fn())
+            except Exception as exc:  # one broken benchmark must not hide the others
+                errors[name] = f"{type(exc).__name__}: {exc}"
+                if not args.json:
+                    traceback.print_exc()
+    if errors:
+        results["errors"] = errors
+    print(json.dumps(results, indent=None if args.json else 2, sort_keys=True))
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,40 @@
+"""The ``goalvlm`` command. Each subcommand lives in its own module and is imported only when used,
+so ``goalvlm --help`` is instant and a broken optional part cannot break the others."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> (module, help). Each module exposes ``main(argv: list[str]) -> int``.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("goalvlm.demo", "run the main job on the embedded default world and write pictures"),
+    "bench": ("goalvlm.bench", "time the hot paths and print one JSON object"),
+    "eval": ("goalvlm.evaluation.cli", "evaluate a policy on generated GOAT-style episodes"),
+    "run": ("goalvlm.launcher", "start the distributed ground station locally over Zenoh"),
+    "serve": ("goalvlm.serve", "start one service: detector | reasoner | agent | fusion | sim | mission | gateway"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: goalvlm <command> [options]", "", "commands:"]
+    lines += [f"  {name:<8} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
+    lines += ["", "goalvlm <command> --help for the options of one command"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        print(f"goalvlm: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

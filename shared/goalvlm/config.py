@@ -1,0 +1,191 @@
+"""One typed configuration for the whole system.
+
+Every constant of the GoalVLM method is a named default here. A config is loaded
+from an optional YAML file and then from the environment (``GOALVLM_`` prefix,
+``__`` between nesting levels, e.g. ``GOALVLM_MAPPING__RESOLUTION_M=0.1``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False)
+
+
+class CameraConfig(_Section):
+    """The RGB-D sensor and how its frames are processed (GOAT-Bench / paper defaults)."""
+
+    sensor_width: int = 360  # W_s, portrait sensor
+    sensor_height: int = 640  # H_s
+    processed_width: int = 160  # W_p, frames are resized (non-uniformly) to this
+    processed_height: int = 120  # H_p
+    hfov_deg: float = 42.0
+    height_m: float = 1.31  # h_s, camera height above the floor
+    elevation_deg: float = 0.0  # camera pitch, positive looks up
+    min_depth_m: float = 0.5
+    max_depth_m: float = 5.0
+
+
+class MappingConfig(_Section):
+    resolution_m: float = 0.05  # 5 cm cells
+    map_size_cells: int = 480  # 480 x 480 = 24 m x 24 m
+    vision_range_m: float = 5.0
+    obstacle_min_height_m: float = 0.25  # band bottom
+    obstacle_height_margin_m: float = 0.50  # band top = camera height + margin
+    obstacle_threshold: float = 1.0  # tau_obs: points per column in the band
+    explored_threshold: float = 1.0
+    floor_tolerance_m: float = 0.10  # points below this count as floor for the free-space mark
+    num_semantic_channels: int = 0
+
+
+class GoalConfig(_Section):
+    detection_threshold: float = 0.30  # tau_det
+    confirmations: int = 2  # N_confirm consecutive consistent detections
+    same_place_radius_m: float = 0.75  # two detections "land in the same place"
+    depth_percentile_low: float = 10.0  # inlier band of depths inside a mask
+    depth_percentile_high: float = 60.0
+    depth_inlier_margin_m: float = 0.30
+    wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
+    success_radius_m: float = 1.0
+
+
+class ValueMapConfig(_Section):
+    prior_mean: float = 0.5  # mu0
+    prior_variance: float = 0.5  # sigma0^2
+    observation_variance: float = 0.1  # variance of one confidence observation at the cone centre
+    ucb_beta: float = 1.7
+    score_radius_m: float = 0.5  # UCB is scored as the median within this radius of a point
+    cone_falloff_power: float = 2.0  # confidence weight falls off as cos(angle from the optical axis)^p
+
+
+class FrontierConfig(_Section):
+    max_candidates: int = 4  # K
+    min_size_cells: int = 10
+    fill_pocket_max_cells: int = 20  # unexplored pockets up to this size are filled first
+
+
+class PlanningConfig(_Section):
+    agent_radius_m: float = 0.17
+    forward_step_m: float = 0.25
+    turn_deg: float = 30.0
+    small_turn_deg: float = 10.0
+    short_term_goal_cells: int = 25  # clip, 1.25 m
+    stop_radius_m: float = 0.8  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    collision_move_threshold_m: float = 0.05
+    max_stuck_steps: int = 12
+    plan_window_margin_cells: int = 40
+
+
+class PolicyConfig(_Section):
+    name: str = "goalvlm"  # goalvlm | nearest-frontier | random
+    vlm_weight_complement: float = 0.35  # w in U = (1-w) s_vlm + w v_ucb
+    replan_period_steps: int = 10
+    use_reasoning: bool = True
+    use_memory: bool = True
+    landmark_vocabulary: list[str] = Field(
+        default_factory=lambda: [
+            "refrigerator", "stove", "sink", "bed", "sofa", "toilet", "bathtub", "tv", "table",
+            "desk", "washing machine", "car",
+        ]
+    )
+    memory_match_threshold: float = 0.80
+    step_budget: int = 500
+
+
+class CoordinationConfig(_Section):
+    allocation: str = "greedy"  # greedy | optimal | none
+    neighbour_radius_m: float = 1.5  # frontiers this close to a taken one are removed too
+
+
+class DetectorConfig(_Section):
+    backend: str = "sim"  # sim | sam3 | http
+    url: str = "http://127.0.0.1:8101"
+    checkpoint: str | None = None  # local folder of a transformers Sam3Model checkpoint
+    batch_window_ms: float = 5.0
+    max_batch: int = 8
+    timeout_s: float = 2.0
+
+
+class ReasonerConfig(_Section):
+    backend: str = "prior"  # prior | openai | transformers | http
+    url: str = "http://127.0.0.1:8102"
+    openai_base_url: str = "http://127.0.0.1:8000/v1"
+    openai_model: str = "SpaceOM"
+    checkpoint: str | None = None  # local Qwen2.5-VL-family folder
+    timeout_s: float = 5.0
+
+
+class SimConfig(_Section):
+    num_agents: int = 2
+    actuation_noise: bool = False
+    seed: int = 0
+
+
+class BusConfig(_Section):
+    mission: str = "default"
+    mode: str = "peer"  # peer (loopback, no multicast) | client (connect to zenohd)
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+
+
+class GoalVLMConfig(BaseSettings):
+    """The whole configuration. ``GoalVLMConfig.load(path)`` reads YAML then environment."""
+
+    model_config = SettingsConfigDict(env_prefix="GOALVLM_", env_nested_delimiter="__", extra="forbid")
+
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    mapping: MappingConfig = Field(default_factory=MappingConfig)
+    goal: GoalConfig = Field(default_factory=GoalConfig)
+    value_map: ValueMapConfig = Field(default_factory=ValueMapConfig)
+    frontiers: FrontierConfig = Field(default_factory=FrontierConfig)
+    planning: PlanningConfig = Field(default_factory=PlanningConfig)
+    policy: PolicyConfig = Field(default_factory=PolicyConfig)
+    coordination: CoordinationConfig = Field(default_factory=CoordinationConfig)
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    reasoner: ReasonerConfig = Field(default_factory=ReasonerConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # environment overrides the file, which overrides the defaults
+        return (env_settings, init_settings)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, **overrides: Any) -> GoalVLMConfig:
+        data: dict[str, Any] = {}
+        if path is not None:
+            text = Path(path).read_text()
+            loaded = yaml.safe_load(text) or {}
+            if not isinstance(loaded, dict):
+                raise ValueError(f"config file {path} must hold a mapping, got {type(loaded).__name__}")
+            data = loaded
+        data.update(overrides)
+        return cls(**data)
+
+    @property
+    def obstacle_band_m(self) -> tuple[float, float]:
+        """Heights above the floor whose points count as obstacles: [25 cm, h_s + 50 cm]."""
+        return (
+            self.mapping.obstacle_min_height_m,
+            self.camera.height_m + self.mapping.obstacle_height_margin_m,
+        )
+
+    @property
+    def turn_rad(self) -> float:
+        return math.radians(self.planning.turn_deg)
