@@ -1,0 +1,207 @@
+"""Object memory across the subtasks of an episode (beyond the paper).
+
+A GOAT episode asks for several targets in the same house; the paper re-explores for each. The team keeps
+here every confident detection of any prompted label (the landmark vocabulary and past targets) with its
+map position, so that a later subtask whose goal matches a remembered label ("fridge" after the landmark
+"refrigerator" was seen) can approach it directly. An entry whose approach fails to confirm the goal is
+marked rejected: it is never offered again, and later sightings of the same label at the same place merge
+into it instead of resurrecting it, so a persistent false positive is not retried forever.
+
+Positions are world ``(x, y)`` metres (``goalvlm.geometry``). The encoder is anything with
+``encode(list[str]) -> (n, d)`` unit-norm embeddings, normally ``goalvlm.text.get_text_encoder()``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class _Encoder(Protocol):
+    def encode(self, texts: list[str] | str) -> np.ndarray: ...
+
+
+@dataclass
+class MemoryEntry:
+    entry_id: int
+    label: str  # the prompt that detected it
+    x: float
+    y: float
+    score: float  # best detection score seen
+    count: int = 1  # sightings merged into this entry
+    rejected: bool = False
+    first_step: int | None = None
+    last_step: int | None = None
+    embedding: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False, compare=False)
+
+    @property
+    def xy(self) -> tuple[float, float]:
+        return (self.x, self.y)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "entry_id": self.entry_id, "label": self.label, "x": self.x, "y": self.y, "score": self.score,
+            "count": self.count, "rejected": self.rejected, "first_step": self.first_step,
+            "last_step": self.last_step,
+        }
+
+
+def _normalise_label(label: str) -> str:
+    return " ".join(label.strip().lower().split())
+
+
+class ObjectMemory:
+    """Remembered detections of one team. Not thread-safe: one owner, share by ``merge``."""
+
+    def __init__(
+        self,
+        encoder: _Encoder,
+        match_threshold: float = 0.8,
+        merge_radius_m: float = 1.0,
+        min_score: float = 0.3,
+    ) -> None:
+        if not -1.0 <= match_threshold <= 1.0:
+            raise ValueError(f"match_threshold is a cosine similarity in [-1, 1], got {match_threshold}")
+        if not merge_radius_m > 0:
+            raise ValueError(f"merge_radius_m must be positive, got {merge_radius_m}")
+        self.encoder = encoder
+        self.match_threshold = float(match_threshold)
+        self.merge_radius_m = float(merge_radius_m)
+        self.min_score = float(min_score)
+        self._entries: dict[int, MemoryEntry] = {}
+        self._next_id = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    @property
+    def entries(self) -> list[MemoryEntry]:
+        return list(self._entries.values())
+
+    def _embed(self, label: str) -> np.ndarray:
+        return np.asarray(self.encoder.encode([label]), dtype=np.float32)[0]
+
+    def _nearest_same_label(self, label: str, x: float, y: float) -> MemoryEntry | None:
+        best, best_d = None, self.merge_radius_m
+        for e in self._entries.values():
+            if e.label != label:
+                continue
+            d = math.hypot(e.x - x, e.y - y)
+            if d <= best_d:
+                best, best_d = e, d
+        return best
+
+    def add(
+        self, label: str, x: float, y: float, score: float, step: int | None = None, count: int = 1,
+        rejected: bool = False,
+    ) -> MemoryEntry | None:
+        """Store one sighting (or ``count`` merged ones). Returns the entry it went into, or ``None`` when
+        the score is below ``min_score``. Same-label entries within ``merge_radius_m`` merge: count-weighted
+        mean position, max score, summed count; a rejected entry stays rejected."""
+        label = _normalise_label(label)
+        if not label:
+            raise ValueError("a memory label must be a non-empty string")
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"position must be finite, got ({x}, {y})")
+        if not (math.isfinite(score) and 0.0 <= score <= 1.0):
+            raise ValueError(f"score must be in [0, 1], got {score}")
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        if score < self.min_score:
+            return None
+        return self._insert(label, float(x), float(y), float(score), step, count, rejected)
+
+    def _insert(
+        self, label: str, x: float, y: float, score: float, step: int | None, count: int, rejected: bool
+    ) -> MemoryEntry:
+        entry = self._nearest_same_label(label, x, y)
+        if entry is None:
+            entry = MemoryEntry(
+                entry_id=self._next_id, label=label, x=x, y=y, score=score, count=count,
+                rejected=rejected, first_step=step, last_step=step, embedding=self._embed(label),
+            )
+            self._entries[entry.entry_id] = entry
+            self._next_id += 1
+            return entry
+        total = entry.count + count
+        entry.x = (entry.x * entry.count + x * count) / total
+        entry.y = (entry.y * entry.count + y * count) / total
+        entry.count = total
+        entry.score = max(entry.score, score)
+        entry.rejected = entry.rejected or rejected
+        if step is not None:
+            entry.first_step = step if entry.first_step is None else min(entry.first_step, step)
+            entry.last_step = step if entry.last_step is None else max(entry.last_step, step)
+        return entry
+
+    def similarities(self, goal_text: str) -> dict[int, float]:
+        """Cosine similarity of ``goal_text`` to every entry's label, by entry id."""
+        if not self._entries:
+            return {}
+        goal = self._embed(_normalise_label(goal_text))
+        ids = list(self._entries)
+        sims = np.stack([self._entries[i].embedding for i in ids]) @ goal
+        return {i: float(s) for i, s in zip(ids, sims, strict=True)}
+
+    def query(self, goal_text: str) -> list[MemoryEntry]:
+        """Non-rejected entries whose label matches ``goal_text`` (similarity >= ``match_threshold``), best
+        first by similarity * score."""
+        if not _normalise_label(goal_text):
+            raise ValueError("goal text must be a non-empty string")
+        sims = self.similarities(goal_text)
+        hits = [(sims[i] * e.score, e) for i, e in self._entries.items()
+                if not e.rejected and sims[i] >= self.match_threshold]
+        hits.sort(key=lambda item: (-item[0], item[1].entry_id))
+        return [e for _, e in hits]
+
+    def mark_rejected(self, entry: MemoryEntry | int) -> None:
+        """The approach to this entry did not confirm the goal: never offer it again."""
+        entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)
+        if entry_id not in self._entries:
+            raise KeyError(f"no memory entry {entry_id}")
+        self._entries[entry_id].rejected = True
+
+    def labels_near(self, x: float, y: float, radius_m: float) -> list[str]:
+        """Distinct labels of non-rejected entries within ``radius_m`` (e.g. landmarks near a frontier)."""
+        found = {e.label for e in self._entries.values()
+                 if not e.rejected and math.hypot(e.x - x, e.y - y) <= radius_m}
+        return sorted(found)
+
+    def merge(self, other: ObjectMemory) -> None:
+        """Fold another memory (a teammate's) into this one, entry by entry, with the same merge rule as
+        ``add``; rejections carry over. Sightings are summed, so merge each sighting once: share deltas or
+        one team memory, not the same memory again and again."""
+        if other is self:
+            return
+        for e in sorted(other._entries.values(), key=lambda e: e.entry_id):
+            # the teammate already judged these confident: its own min_score applied
+            kept = self._insert(e.label, e.x, e.y, e.score, e.first_step, e.count, e.rejected)
+            if e.last_step is not None:
+                kept.last_step = e.last_step if kept.last_step is None else max(kept.last_step, e.last_step)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "version": 1, "match_threshold": self.match_threshold, "merge_radius_m": self.merge_radius_m,
+            "min_score": self.min_score, "next_id": self._next_id,
+            "entries": [e.to_dict() for e in self._entries.values()],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], encoder: _Encoder) -> ObjectMemory:
+        """Rebuild a memory; label embeddings are recomputed with ``encoder`` rather than serialised."""
+        if data.get("version") != 1:
+            raise ValueError(f"unsupported object memory version {data.get('version')!r}")
+        memory = cls(encoder, match_threshold=data["match_threshold"], merge_radius_m=data["merge_radius_m"],
+                     min_score=data["min_score"])
+        for raw in data["entries"]:
+            entry = MemoryEntry(**raw)
+            entry.label = _normalise_label(entry.label)
+            entry.embedding = memory._embed(entry.label)
+            if entry.entry_id in memory._entries:
+                raise ValueError(f"duplicate memory entry id {entry.entry_id}")
+            memory._entries[entry.entry_id] = entry
+        memory._next_id = max([int(data["next_id"]), *(i + 1 for i in memory._entries)])
+        return memory

@@ -1,0 +1,104 @@
+import json
+
+import pytest
+from goalvlm.memory import ObjectMemory
+from goalvlm.text import get_text_encoder
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return get_text_encoder()
+
+
+def test_fridge_matches_refrigerator_not_sofa(encoder):
+    memory = ObjectMemory(encoder, match_threshold=0.8)
+    fridge = memory.add("refrigerator", 3.0, 1.0, 0.7, step=10)
+    memory.add("sofa", -2.0, 4.0, 0.9, step=30)
+    hits = memory.query("fridge")
+    assert [h.entry_id for h in hits] == [fridge.entry_id]
+    assert memory.query("sofa")[0].label == "sofa"
+    assert memory.query("bathtub") == []
+    sims = memory.similarities("fridge")
+    assert sims[fridge.entry_id] > 0.8 > max(v for k, v in sims.items() if k != fridge.entry_id)
+
+
+def test_query_orders_by_similarity_times_score(encoder):
+    memory = ObjectMemory(encoder, match_threshold=0.8)
+    weak = memory.add("refrigerator", 0.0, 0.0, 0.35)
+    strong = memory.add("refrigerator", 6.0, 0.0, 0.9)
+    other = memory.add("fridge", -6.0, 0.0, 0.5)
+    assert [e.entry_id for e in memory.query("refrigerator")] == [strong.entry_id, other.entry_id, weak.entry_id]
+
+
+def test_nearby_sightings_merge(encoder):
+    memory = ObjectMemory(encoder, merge_radius_m=1.0)
+    first = memory.add("Refrigerator ", 2.0, 0.0, 0.5, step=3)
+    same = memory.add("refrigerator", 2.6, 0.0, 0.8, step=9)
+    assert same is first and len(memory) == 1
+    same = memory.add("refrigerator", 2.3, 0.9, 0.6, step=5)
+    assert same is first
+    assert first.count == 3
+    assert first.x == pytest.approx((2.0 + 2.6 + 2.3) / 3)
+    assert first.y == pytest.approx(0.3)
+    assert first.score == pytest.approx(0.8)
+    assert (first.first_step, first.last_step) == (3, 9)
+    far = memory.add("refrigerator", 6.0, 0.0, 0.6)
+    other_label = memory.add("sink", 2.0, 0.0, 0.6)
+    assert len({first.entry_id, far.entry_id, other_label.entry_id}) == 3
+    assert memory.add("refrigerator", 2.0, 0.0, 0.1) is None  # not confident: not stored
+    assert first.count == 3
+
+
+def test_rejected_entry_is_not_offered_again_even_when_seen_again(encoder):
+    memory = ObjectMemory(encoder)
+    entry = memory.add("toilet", 1.0, 1.0, 0.6)
+    assert memory.query("toilet") == [entry]
+    memory.mark_rejected(entry)
+    assert memory.query("toilet") == []
+    again = memory.add("toilet", 1.2, 1.0, 0.95)  # the same false positive, seen once more
+    assert again is entry and again.rejected
+    assert memory.query("toilet") == []
+    elsewhere = memory.add("toilet", 8.0, 1.0, 0.5)
+    assert memory.query("toilet") == [elsewhere]
+    with pytest.raises(KeyError):
+        memory.mark_rejected(99)
+
+
+def test_team_merge_and_round_trip(encoder):
+    a = ObjectMemory(encoder)
+    b = ObjectMemory(encoder)
+    a.add("refrigerator", 2.0, 0.0, 0.6, step=1)
+    rejected = a.add("bed", 5.0, 5.0, 0.7, step=2)
+    a.mark_rejected(rejected)
+    b.add("refrigerator", 2.4, 0.0, 0.9, step=4)
+    b.add("sofa", -3.0, 0.0, 0.8, step=6)
+    b.add("bed", 5.3, 5.0, 0.9, step=7)
+    b.merge(a)
+    assert len(b) == 3
+    fridge = b.query("fridge")[0]
+    assert fridge.count == 2 and fridge.x == pytest.approx(2.2) and fridge.score == pytest.approx(0.9)
+    assert fridge.first_step == 1 and fridge.last_step == 4
+    assert b.query("bed") == []  # a teammate's rejection carries over
+    restored = ObjectMemory.from_dict(json.loads(json.dumps(b.to_dict())), encoder)
+    assert [e.to_dict() for e in restored.entries] == [e.to_dict() for e in b.entries]
+    assert restored.query("fridge")[0].entry_id == fridge.entry_id
+    new = restored.add("lamp", 9.0, 9.0, 0.5)
+    assert new.entry_id not in {e.entry_id for e in b.entries}
+    assert restored.labels_near(2.0, 0.0, 1.0) == ["refrigerator"]
+
+
+def test_bad_input(encoder):
+    memory = ObjectMemory(encoder)
+    with pytest.raises(ValueError):
+        memory.add("", 0.0, 0.0, 0.5)
+    with pytest.raises(ValueError):
+        memory.add("cup", float("nan"), 0.0, 0.5)
+    with pytest.raises(ValueError):
+        memory.add("cup", 0.0, 0.0, 1.5)
+    with pytest.raises(ValueError):
+        memory.query("  ")
+    with pytest.raises(ValueError):
+        ObjectMemory(encoder, merge_radius_m=0.0)
+    with pytest.raises(ValueError):
+        ObjectMemory.from_dict({"version": 99}, encoder)
+    assert len(memory) == 0
