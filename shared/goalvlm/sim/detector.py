@@ -1,0 +1,298 @@
+"""The simulated detector backend (``sim``): SAM3's answer (boxes, scores, masks for text prompts) computed
+from the simulator's instance-id image, imperfect on purpose.
+
+For every prompt and every visible instance (id > 0; ids <= 0 are structure and agents, never detected):
+
+1. **text match** -- cosine similarity (MiniLM, ``goalvlm.text``) between the prompt and the instance's
+   category name and its language description, the larger of the two;
+2. **confidence** -- ``sigmoid((sim - text_midpoint) / text_width + bias + noise)``: the logistic turns the
+   similarity into a detector-like confidence (synonyms ~1, related concepts such as mug / cup or sofa /
+   armchair in between, unrelated ~0); ``bias`` is a persistent per-(instance, prompt) offset (some objects
+   are simply hard for a detector, in every frame) and ``noise`` a per-frame one. Noise in logit space
+   moves uncertain scores most and leaves clear accepts and clear rejects alone;
+3. **visibility** -- the confidence is multiplied by an area factor (visible fraction of the frame,
+   ``f / (f + area_half_fraction)``), a distance factor (median depth of the instance's pixels beyond
+   ``near_m`` fades as ``1 / (1 + ((d - near_m) / distance_half_m)^2)``) and a per-category difficulty
+   (mirrors, glass, photos, books ... are hard);
+4. **misses** -- each (prompt, instance, frame) is dropped with probability
+   ``miss_rate + hard_miss_gain * (1 - difficulty)``;
+5. **spurious detections** -- with probability ``spurious_rate`` per prompt and frame, one other visible
+   instance is returned with a low score drawn in ``[spurious_score_low, spurious_score_high]``;
+6. **masks** are the instance's pixels, eroded or dilated by ``mask_jitter_px`` at random; boxes are
+   the masks' bounding boxes.
+
+Determinism: the detector is a pure function of ``(seed, instance-id image, depth, prompt)``, like a real
+network is of its input: the per-frame random stream is seeded from ``seed``, a BLAKE2 hash of the id and
+depth images and a hash of the prompt, and the persistent bias from ``seed``, the instance id, its
+category and the prompt. So results do not depend on call order, on the other prompts of a request, or on
+which worker process asks.
+
+The detector never reports the instance's category: ``Detection.label`` is the prompt, as with SAM3.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from goalvlm.perception import Detection, GroundTruth, InstanceInfo
+
+# Difficulty of a category for a text-prompted detector, in (0, 1]: the confidence is multiplied by it and
+# the miss rate grows with (1 - difficulty). Reflective, transparent, thin and flat-on-a-wall things are
+# where real detectors fail. Looked up by exact category name, then by any word of the name, else 1.
+DEFAULT_DIFFICULTY: dict[str, float] = {
+    "mirror": 0.45,
+    "glass door": 0.45,
+    "glass": 0.55,
+    "window": 0.6,
+    "photo": 0.55,
+    "picture": 0.6,
+    "picture frame": 0.6,
+    "painting": 0.7,
+    "poster": 0.65,
+    "book": 0.6,
+    "magazine": 0.55,
+    "remote": 0.5,
+    "remote control": 0.5,
+    "phone": 0.55,
+    "cell phone": 0.55,
+    "light switch": 0.4,
+    "outlet": 0.4,
+    "bottle": 0.75,
+    "cup": 0.75,
+    "mug": 0.75,
+    "vase": 0.8,
+    "clock": 0.8,
+    "towel": 0.75,
+    "curtain": 0.8,
+    "rug": 0.7,
+    "mat": 0.7,
+    "keyboard": 0.8,
+    "shelf": 0.85,
+    "plate": 0.75,
+    "bowl": 0.8,
+}
+
+
+class SimDetectorParams(BaseModel):
+    """Every knob of the noise model, defaulted so that detection is realistically imperfect."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    text_midpoint: float = Field(0.68, description="cosine similarity at which the text confidence is 0.5")
+    text_width: float = Field(0.06, gt=0, description="similarity units per logit unit (lower = sharper)")
+    instance_bias_std: float = Field(
+        0.8, ge=0, description="std (logit units) of the persistent per-(instance, prompt) confidence offset")
+    frame_noise_std: float = Field(0.6, ge=0, description="std (logit units) of the per-frame confidence noise")
+    area_half_fraction: float = Field(
+        0.003, gt=0, description="visible fraction of the frame at which the area factor is 0.5")
+    min_pixels: int = Field(3, ge=1, description="instances with fewer visible pixels are never detected")
+    near_m: float = Field(3.0, ge=0, description="no distance penalty up to this median depth (m)")
+    distance_half_m: float = Field(
+        3.0, gt=0, description="the distance factor is 0.5 this far beyond near_m")
+    default_difficulty: float = Field(1.0, gt=0, le=1, description="difficulty of categories not in the table")
+    difficulty: dict[str, float] = Field(
+        default_factory=lambda: dict(DEFAULT_DIFFICULTY),
+        description="per-category difficulty in (0, 1], by category name (see DEFAULT_DIFFICULTY)")
+    miss_rate: float = Field(0.06, ge=0, le=1, description="probability that a detectable instance is missed")
+    hard_miss_gain: float = Field(
+        0.35, ge=0, le=1, description="extra miss probability per unit of (1 - difficulty)")
+    spurious_rate: float = Field(
+        0.03, ge=0, le=1, description="probability per prompt and frame of one detection on an unrelated instance")
+    spurious_score_low: float = Field(0.2, ge=0, le=1, description="lowest score of a spurious detection")
+    spurious_score_high: float = Field(0.45, ge=0, le=1, description="highest score of a spurious detection")
+    mask_jitter_px: int = Field(1, ge=0, description="masks are eroded or dilated by up to this many pixels")
+    use_description: bool = Field(
+        True, description="match prompts against instance descriptions as well as category names")
+
+    def difficulty_of(self, category: str) -> float:
+        name = " ".join(category.lower().replace("_", " ").split())
+        if name in self.difficulty:
+            return self.difficulty[name]
+        by_word = [self.difficulty[w] for w in name.split() if w in self.difficulty]
+        return min(by_word) if by_word else self.default_difficulty
+
+
+@dataclass(frozen=True)
+class _Visible:
+    instance_id: int
+    info: InstanceInfo
+    pixels: int
+    median_depth: float | None
+
+
+def _stable_hash(*parts: bytes | str) -> int:
+    digest = hashlib.blake2b(digest_size=8)
+    for part in parts:
+        digest.update(part.encode() if isinstance(part, str) else part)
+        digest.update(b"\x1f")
+    return int.from_bytes(digest.digest(), "little")
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    return (int(x), int(y), int(x + w), int(y + h))
+
+
+class SimDetector:
+    """``goalvlm.perception.Detector`` over simulator ground truth (see the module docstring)."""
+
+    name = "sim"
+
+    def __init__(self, params: SimDetectorParams | None = None, encoder=None, seed: int = 0) -> None:
+        self.params = params or SimDetectorParams()
+        if self.params.spurious_score_low > self.params.spurious_score_high:
+            raise ValueError("spurious_score_low must not exceed spurious_score_high")
+        self._encoder = encoder
+        self.seed = int(seed)
+        self._bias_cache: dict[tuple[int, str, str], float] = {}
+
+    @property
+    def encoder(self):
+        if self._encoder is None:
+            from goalvlm.text import get_text_encoder
+
+            self._encoder = get_text_encoder()  # loaded on first use: construction stays cheap
+        return self._encoder
+
+    # -- helpers -------------------------------------------------------------------------------------------
+    def _visible(self, gt: GroundTruth) -> list[_Visible]:
+        ids = gt.instance_ids
+        flat = ids.ravel()
+        positive = flat[flat > 0]
+        if positive.size == 0:
+            return []
+        present, counts = np.unique(positive, return_counts=True)
+        depth = None if gt.depth is None else np.asarray(gt.depth, dtype=np.float32).ravel()
+        visible = []
+        for iid, n in zip(present.tolist(), counts.tolist(), strict=True):
+            info = gt.instances.get(int(iid))
+            if info is None or n < self.params.min_pixels:
+                continue  # an id the scene does not describe cannot be matched to text
+            median = None
+            if depth is not None:
+                d = depth[flat == iid]
+                d = d[np.isfinite(d) & (d > 0)]
+                median = float(np.median(d)) if d.size else None
+            visible.append(_Visible(int(iid), info, int(n), median))
+        return visible
+
+    def _text_similarity(self, prompt: str, visible: list[_Visible]) -> np.ndarray:
+        # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
+        # shape, which would make a prompt's scores depend on the other prompts of the request
+        prompt_emb = np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64)
+        categories = np.asarray(self.encoder.encode([v.info.category for v in visible]), dtype=np.float64)
+        sims = categories @ prompt_emb
+        if self.params.use_description:
+            described = [i for i, v in enumerate(visible) if v.info.description.strip()]
+            if described:
+                descriptions = np.asarray(
+                    self.encoder.encode([visible[i].info.description for i in described]), dtype=np.float64)
+                sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
+        return sims
+
+    def _bias(self, iid: int, category: str, prompt: str) -> float:
+        key = (iid, category, prompt)
+        if key not in self._bias_cache:
+            rng = np.random.default_rng([self.seed, 1, iid, _stable_hash(category, prompt)])
+            self._bias_cache[key] = float(rng.normal(0.0, self.params.instance_bias_std))
+        return self._bias_cache[key]
+
+    def _visibility(self, v: _Visible, frame_pixels: int) -> float:
+        p = self.params
+        fraction = v.pixels / frame_pixels
+        area = fraction / (fraction + p.area_half_fraction)
+        distance = 1.0
+        if v.median_depth is not None:
+            excess = max(0.0, v.median_depth - p.near_m) / p.distance_half_m
+            distance = 1.0 / (1.0 + excess * excess)
+        return area * distance * p.difficulty_of(v.info.category)
+
+    def _mask(self, ids: np.ndarray, iid: int, rng: np.random.Generator) -> np.ndarray:
+        mask = ids == iid
+        k = self.params.mask_jitter_px
+        if k > 0:
+            op = rng.integers(-1, 2)  # erode, keep, dilate
+            if op != 0:
+                kernel = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
+                fn = cv2.dilate if op > 0 else cv2.erode
+                jittered = fn(mask.astype(np.uint8), kernel).astype(bool)
+                if jittered.any():
+                    mask = jittered
+        return mask
+
+    # -- the Detector protocol ------------------------------------------------------------------------------
+    def detect(
+        self,
+        rgb: np.ndarray | None,
+        prompts: list[str],
+        threshold: float = 0.3,
+        ground_truth: GroundTruth | None = None,
+    ) -> list[Detection]:
+        """Detections with score >= ``threshold`` for every prompt, best first within a prompt."""
+        if ground_truth is None:
+            raise ValueError(
+                "the sim detector answers from simulator ground truth: pass ground_truth (instance ids, "
+                "instances, depth); for real images use the sam3 backend")
+        if isinstance(prompts, str):
+            raise ValueError("prompts must be a list of strings, not one string")
+        if any(not isinstance(p, str) or not p.strip() for p in prompts):
+            raise ValueError(f"every prompt must be a non-empty string, got {prompts!r}")
+        if not (math.isfinite(threshold) and 0.0 <= threshold <= 1.0):
+            raise ValueError(f"threshold must be in [0, 1], got {threshold}")
+        ids = np.asarray(ground_truth.instance_ids)
+        if ids.ndim != 2 or ids.size == 0 or not np.issubdtype(ids.dtype, np.integer):
+            raise ValueError(f"instance_ids must be a non-empty (H, W) integer image, got {ids.dtype} {ids.shape}")
+        if ground_truth.depth is not None and np.shape(ground_truth.depth) != ids.shape:
+            raise ValueError(f"depth {np.shape(ground_truth.depth)} does not match instance ids {ids.shape}")
+        if rgb is not None and np.shape(rgb)[:2] != ids.shape:
+            raise ValueError(f"rgb {np.shape(rgb)[:2]} does not match instance ids {ids.shape}")
+        if not prompts:
+            return []
+        visible = self._visible(ground_truth)
+        if not visible:
+            return []
+
+        p = self.params
+        ids = np.ascontiguousarray(ids)
+        frame_parts = [ids.tobytes(), str(ids.shape)]
+        if ground_truth.depth is not None:
+            frame_parts.append(np.ascontiguousarray(ground_truth.depth, dtype=np.float32).tobytes())
+        frame_key = _stable_hash(*frame_parts)
+        visibility = np.array([self._visibility(v, ids.size) for v in visible])
+        miss_prob = np.array([min(1.0, p.miss_rate + p.hard_miss_gain * (1.0 - p.difficulty_of(v.info.category)))
+                              for v in visible])
+
+        detections: list[Detection] = []
+        for prompt in prompts:
+            rng = np.random.default_rng([self.seed, 2, frame_key, _stable_hash(prompt)])
+            # draw every stream in full so each instance's outcome does not depend on the others'
+            noise = rng.normal(0.0, p.frame_noise_std, size=len(visible))
+            missed = rng.random(len(visible)) < miss_prob
+            spurious_draw, spurious_pick, spurious_score = rng.random(), rng.random(), rng.random()
+            bias = np.array([self._bias(v.instance_id, v.info.category, prompt) for v in visible])
+            sims = self._text_similarity(prompt, visible)
+            confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
+            scores = np.where(missed, 0.0, confidence * visibility)
+            if spurious_draw < p.spurious_rate:
+                candidates = np.flatnonzero(scores < threshold)
+                if candidates.size:
+                    j = candidates[int(spurious_pick * candidates.size)]
+                    scores[j] = p.spurious_score_low + spurious_score * (p.spurious_score_high - p.spurious_score_low)
+            mask_rng = np.random.default_rng([self.seed, 3, frame_key, _stable_hash(prompt)])
+            for j in np.argsort(-scores, kind="stable"):
+                score = float(scores[j])
+                if score < threshold or score <= 0.0:
+                    break
+                mask = self._mask(ids, visible[j].instance_id, mask_rng)
+                detections.append(Detection(prompt=prompt, score=score, box=_box(mask), mask=mask, label=prompt))
+        return detections
