@@ -79,6 +79,9 @@ DEFAULT_DIFFICULTY: dict[str, float] = {
 }
 
 
+_BIAS_CACHE_MAX = 100_000
+
+
 class SimDetectorParams(BaseModel):
     """Every knob of the noise model, defaulted so that detection is realistically imperfect."""
 
@@ -203,6 +206,8 @@ class SimDetector:
     def _bias(self, iid: int, category: str, prompt: str) -> float:
         key = (iid, category, prompt)
         if key not in self._bias_cache:
+            if len(self._bias_cache) >= _BIAS_CACHE_MAX:
+                self._bias_cache.clear()  # recomputed identically on demand: a cache, not state
             rng = np.random.default_rng([self.seed, 1, iid, _stable_hash(category, prompt)])
             self._bias_cache[key] = float(rng.normal(0.0, self.params.instance_bias_std))
         return self._bias_cache[key]
