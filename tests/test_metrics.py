@@ -163,9 +163,12 @@ def test_aggregate_breakdowns():
     lo, hi = m["SR_ci95"]
     assert lo <= m["SR"] <= hi
     assert set(METRIC_DEFINITIONS) <= set(m["definitions"])
-    json.dumps(m)  # JSON-ready
+    json.dumps(m, allow_nan=False)  # strict JSON
     with pytest.raises(ValueError):
         aggregate([])
+    lost = aggregate([EpisodeResult("d", [_subtask("d", 0, False, dtg=math.inf)])])
+    assert lost["DTG"] is None and lost["DTG_unreachable"] == 1
+    json.dumps(lost, allow_nan=False)
 
 
 def test_bootstrap_ci_contains_mean_and_is_deterministic():

@@ -52,7 +52,8 @@ METRIC_DEFINITIONS: dict[str, str] = {
     "SPL": "success weighted by path length, mean over subtasks of S * l / max(l, p); l = geodesic start distance "
            "to the nearest success region, p = team path length (sum over steps of the max displacement across agents)",
     "DTG": "distance to goal at termination, mean over subtasks of the geodesic distance (m) to the nearest success "
-           "region, minimum across agents; non-finite (unreachable) values are excluded and counted",
+           "region, minimum across agents; non-finite (unreachable) values are excluded and counted in "
+           "DTG_unreachable (null when every subtask is unreachable)",
     "DTG_failures": "mean DTG (m) over failed subtasks only",
     "path_length": "mean team path length (m) per subtask: sum over steps of the maximum per-step displacement "
                    "across agents",
@@ -353,7 +354,7 @@ def aggregate(
         "num_subtasks": len(subtasks),
         "SR": float(success.mean()),
         "SPL": float(spl.mean()),
-        "DTG": float(dtg[finite].mean()) if finite.any() else math.inf,
+        "DTG": float(dtg[finite].mean()) if finite.any() else None,  # None, not inf: strict JSON
         "DTG_unreachable": int((~finite).sum()),
         "DTG_failures": float(dtg[failed & finite].mean()) if (failed & finite).any() else 0.0,
         "path_length": float(np.mean([s.path_length for s in subtasks])),
