@@ -1,0 +1,526 @@
+"""Point-goal planning on the BEV grid: traversable map, Fast Marching geodesics, short-term goal, controller.
+
+Grids are ``(H, W)`` with ``grid[row, col]``; rows follow ``+y`` and columns ``+x`` (see ``goalvlm.geometry``),
+so the heading ``theta`` (counter-clockwise from ``+x``) of a step ``(d_row, d_col)`` is ``atan2(d_row, d_col)``.
+Distances returned by the grid functions are in cells; the ``*_m`` fields are metres.
+
+The speed budget of one agent step (issue 3: median <= 20 ms on 480 x 480, where one full-map ``skfmm`` call
+takes ~45 ms on one core) is met by two things the ``Planner`` does:
+
+* it marches only inside a window around the agent and the goal (plus a margin), falling back to the
+  full map when the goal is unreachable inside the window;
+* it keeps the last distance field and reuses it while the goal and the traversable cells of its window
+  are unchanged and the agent is still inside it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import skfmm
+
+from goalvlm.actions import Action
+from goalvlm.config import GoalVLMConfig
+from goalvlm.geometry import wrap_angle
+
+Window = tuple[int, int, int, int]  # row0, row1, col0, col1 (half-open)
+
+_NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
+
+
+def _check_grid(name: str, grid: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:
+    grid = np.asarray(grid)
+    if grid.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (H, W) grid, got shape {grid.shape}")
+    if shape is not None and grid.shape != tuple(shape):
+        raise ValueError(f"{name} has shape {grid.shape}, expected {tuple(shape)}")
+    return grid.astype(bool, copy=False)
+
+
+def _check_cell(name: str, cell: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int]:
+    r, c = int(cell[0]), int(cell[1])
+    if not (0 <= r < shape[0] and 0 <= c < shape[1]):
+        raise ValueError(f"{name} {cell} lies outside the {shape} grid")
+    return r, c
+
+
+def disk_kernel(radius_cells: int) -> np.ndarray:
+    """A filled disk of the given radius as a ``uint8`` structuring element (``1 x 1`` for radius 0)."""
+    radius_cells = max(int(radius_cells), 0)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_cells + 1, 2 * radius_cells + 1))
+
+
+def agent_radius_cells(agent_radius_m: float, resolution_m: float) -> int:
+    if resolution_m <= 0:
+        raise ValueError(f"resolution must be positive, got {resolution_m}")
+    return int(math.ceil(agent_radius_m / resolution_m - 1e-9))
+
+
+def traversable_map(
+    obstacle: np.ndarray,
+    visited: np.ndarray | None,
+    agent_radius_m: float,
+    resolution_m: float,
+    collision: np.ndarray | None = None,
+) -> np.ndarray:
+    """Cells the agent centre may occupy: not within ``agent_radius_m`` of an obstacle, or already visited.
+
+    Unknown cells count as traversable (optimistic planning towards frontiers). Cells the controller
+    marked as blocked after a collision (``collision``) are obstacles too, and are dilated the same way;
+    visited cells stay free because the agent has demonstrably stood there.
+    """
+    obstacle = _check_grid("obstacle", obstacle)
+    blocked = obstacle if collision is None else obstacle | _check_grid("collision", collision, obstacle.shape)
+    dilated = cv2.dilate(blocked.view(np.uint8), disk_kernel(agent_radius_cells(agent_radius_m, resolution_m)))
+    traversable = dilated == 0
+    if visited is not None:
+        traversable |= _check_grid("visited", visited, obstacle.shape)
+    return traversable
+
+
+def _march(traversable: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Geodesic distance (cells) from ``goal`` through ``traversable``; ``inf`` where not reachable."""
+    sources = goal & traversable
+    out = np.full(traversable.shape, np.inf)
+    if not sources.any():
+        return out
+    phi = np.where(sources, 0.0, 1.0)
+    try:
+        dist = skfmm.distance(np.ma.MaskedArray(phi, mask=~traversable), dx=1.0)
+    except ValueError:  # skfmm finds no zero contour, e.g. a one-cell island
+        out[sources] = 0.0
+        return out
+    if np.ma.isMaskedArray(dist):
+        # skfmm masks the cells the front never reached: those are unreachable, not at distance 0
+        np.copyto(out, dist.data, where=~np.ma.getmaskarray(dist))
+    else:
+        out[:] = dist
+    out[sources] = 0.0
+    return out
+
+
+def geodesic_distance(traversable: np.ndarray, goal_mask: np.ndarray, window: Window | None = None) -> np.ndarray:
+    """Fast-Marching distance in cells from the goal cells to every cell; ``inf`` where unreachable.
+
+    Goal cells that are not traversable are not sources (dilate an object goal into free space first).
+    With ``window = (row0, row1, col0, col1)`` only that crop is marched (paths may not leave it) and
+    every cell outside it is ``inf``.
+    """
+    traversable = _check_grid("traversable", traversable)
+    goal_mask = _check_grid("goal_mask", goal_mask, traversable.shape)
+    if window is None:
+        return _march(traversable, goal_mask)
+    r0, r1, c0, c1 = _clip_window(window, traversable.shape)
+    out = np.full(traversable.shape, np.inf)
+    out[r0:r1, c0:c1] = _march(traversable[r0:r1, c0:c1], goal_mask[r0:r1, c0:c1])
+    return out
+
+
+def _clip_window(window: Window, shape: tuple[int, int]) -> Window:
+    r0, r1, c0, c1 = (int(v) for v in window)
+    r0, c0 = max(r0, 0), max(c0, 0)
+    r1, c1 = min(r1, shape[0]), min(c1, shape[1])
+    if r1 <= r0 or c1 <= c0:
+        raise ValueError(f"window {window} does not overlap the {shape} grid")
+    return r0, r1, c0, c1
+
+
+def _segment_clear(traversable: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
+    # one sample per step along the major axis (a digital line), ties rounded the same way everywhere
+    n = max(abs(b[0] - a[0]), abs(b[1] - a[1])) + 1
+    rows = np.floor(np.linspace(a[0], b[0], n) + 0.5).astype(np.int64)
+    cols = np.floor(np.linspace(a[1], b[1], n) + 0.5).astype(np.int64)
+    return bool(traversable[rows, cols].all())
+
+
+def descend(distance: np.ndarray, start: tuple[int, int], max_cells: int) -> list[tuple[int, int]]:
+    """Steepest 8-neighbour descent of a distance field from ``start``; stops at the goal or after
+    ``max_cells`` of path length. Only finite (reachable, hence traversable) cells are ever entered."""
+    h, w = distance.shape
+    path = [start]
+    r, c = start
+    length = 0.0
+    while distance[r, c] > 0.0:
+        nb = _NEIGHBOURS + (r, c)
+        ok = (nb[:, 0] >= 0) & (nb[:, 0] < h) & (nb[:, 1] >= 0) & (nb[:, 1] < w)
+        nb = nb[ok]
+        values = distance[nb[:, 0], nb[:, 1]]
+        best = int(np.argmin(values))
+        if not values[best] < distance[r, c]:
+            break  # a flat spot or local minimum of the discrete field: stay
+        step = math.hypot(nb[best, 0] - r, nb[best, 1] - c)
+        if length + step > max_cells + 1e-9:
+            break
+        length += step
+        r, c = int(nb[best, 0]), int(nb[best, 1])
+        path.append((r, c))
+    return path
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One planning step. ``short_term_goal`` is a traversable cell on the descent from the agent."""
+
+    short_term_goal: tuple[int, int]
+    distance_m: float  # geodesic agent -> goal; inf when unreachable
+    reachable: bool
+    path: tuple[tuple[int, int], ...]  # the descent cells from the agent, at most short_term_goal_cells long
+    window: Window  # the crop the field was marched in (the full map when not windowed)
+    windowed: bool
+    reused: bool  # the distance field of the previous call was reused (no FMM this step)
+
+
+@dataclass
+class _FieldCache:
+    window: Window
+    traversable: np.ndarray  # crop, the one marched
+    goal: np.ndarray  # crop of the goal mask
+    goal_full_count: int
+    distance: np.ndarray  # crop
+
+
+class Planner:
+    """Stateful per-agent FMM planner: windowed marching with a full-map fallback, and field reuse.
+
+    All state lives on the instance; two planners never share a cache.
+    """
+
+    def __init__(self, cfg: GoalVLMConfig, frame_shape: tuple[int, int], windowed: bool = True) -> None:
+        if len(frame_shape) != 2 or min(frame_shape) <= 0:
+            raise ValueError(f"frame_shape must be (H, W) with positive sizes, got {frame_shape}")
+        self.shape = (int(frame_shape[0]), int(frame_shape[1]))
+        self.resolution_m = cfg.mapping.resolution_m
+        self.planning = cfg.planning.model_copy()
+        self.windowed = windowed
+        # windows larger than this share of the map are marched as the full map (no gain, more fallbacks)
+        self.max_window_fraction = 0.6
+        self._cache: _FieldCache | None = None
+        self.fmm_calls = 0
+
+    def reset(self) -> None:
+        self._cache = None
+
+    def goal_mask(self, goal: np.ndarray | tuple[int, int]) -> np.ndarray:
+        if isinstance(goal, np.ndarray) and goal.ndim == 2:
+            mask = _check_grid("goal mask", goal, self.shape)
+        else:
+            r, c = _check_cell("goal cell", goal, self.shape)
+            mask = np.zeros(self.shape, bool)
+            mask[r, c] = True
+        if not mask.any():
+            raise ValueError("goal mask is empty")
+        return mask
+
+    def traversable(
+        self, obstacle: np.ndarray, visited: np.ndarray | None, collision: np.ndarray | None = None
+    ) -> np.ndarray:
+        return traversable_map(obstacle, visited, self.planning.agent_radius_m, self.resolution_m, collision)
+
+    def _window_for(self, agent: tuple[int, int], goal: np.ndarray) -> Window:
+        h, w = self.shape
+        if not self.windowed:
+            return (0, h, 0, w)
+        rows, cols = np.nonzero(goal)
+        m = self.planning.plan_window_margin_cells
+        r0 = max(min(agent[0], int(rows.min())) - m, 0)
+        r1 = min(max(agent[0], int(rows.max())) + m + 1, h)
+        c0 = max(min(agent[1], int(cols.min())) - m, 0)
+        c1 = min(max(agent[1], int(cols.max())) + m + 1, w)
+        if (r1 - r0) * (c1 - c0) > self.max_window_fraction * h * w:
+            return (0, h, 0, w)
+        return (r0, r1, c0, c1)
+
+    def _cached_field(
+        self, traversable: np.ndarray, goal: np.ndarray, agent: tuple[int, int]
+    ) -> _FieldCache | None:
+        cache = self._cache
+        if cache is None:
+            return None
+        r0, r1, c0, c1 = cache.window
+        margin = 2  # keep the agent off the window edge, where a crop field is least trustworthy
+        full = cache.window == (0, self.shape[0], 0, self.shape[1])
+        if not full and not (r0 + margin <= agent[0] < r1 - margin and c0 + margin <= agent[1] < c1 - margin):
+            return None
+        if not full and int(np.count_nonzero(goal)) != cache.goal_full_count:
+            return None  # part of the goal left the window, or the goal changed
+        if not np.array_equal(goal[r0:r1, c0:c1], cache.goal):
+            return None
+        if not np.array_equal(traversable[r0:r1, c0:c1], cache.traversable):
+            return None
+        return cache
+
+    def plan(
+        self,
+        obstacle: np.ndarray,
+        visited: np.ndarray | None,
+        agent_cell: tuple[int, int],
+        goal: np.ndarray | tuple[int, int],
+        collision: np.ndarray | None = None,
+    ) -> PlanResult:
+        """Plan from ``agent_cell`` to ``goal`` (a cell or a bool mask of goal cells).
+
+        ``collision`` is the controller's map of cells found blocked by bumping into them.
+        """
+        obstacle = _check_grid("obstacle", obstacle, self.shape)
+        agent = _check_cell("agent cell", agent_cell, self.shape)
+        goal_mask = self.goal_mask(goal)
+        traversable = self.traversable(obstacle, visited, collision)
+        traversable[agent] = True  # the agent stands here, whatever the map says
+
+        cache = self._cached_field(traversable, goal_mask, agent)
+        reused = cache is not None
+        if cache is None:
+            window = self._window_for(agent, goal_mask)
+            cache = self._march_window(traversable, goal_mask, window)
+            local = (agent[0] - window[0], agent[1] - window[2])
+            if not np.isfinite(cache.distance[local]) and window != (0, self.shape[0], 0, self.shape[1]):
+                # unreachable inside the window does not mean unreachable: try the whole map
+                cache = self._march_window(traversable, goal_mask, (0, self.shape[0], 0, self.shape[1]))
+            self._cache = cache
+
+        r0, r1, c0, c1 = cache.window
+        local = (agent[0] - r0, agent[1] - c0)
+        dist_cells = float(cache.distance[local])
+        reachable = math.isfinite(dist_cells)
+        if not reachable:
+            escape = self._escape_cell(cache, local)
+            if escape is not None:
+                # boxed in by inflated obstacles (a noisy pose, fresh bump marks): step to the nearest cell
+                # from which the goal is reachable
+                cell, dist_cells = escape
+                return PlanResult(
+                    short_term_goal=(cell[0] + r0, cell[1] + c0),
+                    distance_m=dist_cells * self.resolution_m,
+                    reachable=True,
+                    path=(agent, (cell[0] + r0, cell[1] + c0)),
+                    window=cache.window,
+                    windowed=cache.window != (0, self.shape[0], 0, self.shape[1]),
+                    reused=reused,
+                )
+        if reachable:
+            local_path = descend(cache.distance, local, self.planning.short_term_goal_cells)
+            crop_trav = cache.traversable
+            # the farthest descent cell in straight-line sight, so heading for it never cuts a corner
+            # (at least the first descent step, which is adjacent and so needs no sight check)
+            stg_local = local_path[min(1, len(local_path) - 1)]
+            for cell in reversed(local_path[2:]):
+                if _segment_clear(crop_trav, local, cell):
+                    stg_local = cell
+                    break
+            path = tuple((r + r0, c + c0) for r, c in local_path)
+            stg = (stg_local[0] + r0, stg_local[1] + c0)
+        else:
+            path = (agent,)
+            stg = agent
+        return PlanResult(
+            short_term_goal=stg,
+            distance_m=dist_cells * self.resolution_m,
+            reachable=reachable,
+            path=path,
+            window=cache.window,
+            windowed=cache.window != (0, self.shape[0], 0, self.shape[1]),
+            reused=reused,
+        )
+
+    def _escape_cell(self, cache: _FieldCache, local: tuple[int, int]) -> tuple[tuple[int, int], float] | None:
+        radius = 2 * agent_radius_cells(self.planning.agent_radius_m, self.resolution_m)
+        h, w = cache.distance.shape
+        r0, r1 = max(local[0] - radius, 0), min(local[0] + radius + 1, h)
+        c0, c1 = max(local[1] - radius, 0), min(local[1] + radius + 1, w)
+        patch = cache.distance[r0:r1, c0:c1]
+        rr, cc = np.nonzero(np.isfinite(patch))
+        if len(rr) == 0:
+            return None
+        hop = np.hypot(rr + r0 - local[0], cc + c0 - local[1])
+        keep = hop <= radius
+        if not keep.any():
+            return None
+        total = np.where(keep, hop + patch[rr, cc], np.inf)
+        best = int(np.argmin(total))
+        return (int(rr[best] + r0), int(cc[best] + c0)), float(total[best])
+
+    def _march_window(self, traversable: np.ndarray, goal: np.ndarray, window: Window) -> _FieldCache:
+        r0, r1, c0, c1 = window
+        trav = traversable[r0:r1, c0:c1].copy()
+        goal_crop = goal[r0:r1, c0:c1].copy()
+        self.fmm_calls += 1
+        return _FieldCache(window, trav, goal_crop, int(np.count_nonzero(goal)), _march(trav, goal_crop))
+
+    def distance_field(self) -> tuple[Window, np.ndarray] | None:
+        """The last marched field (cells) and its window, for inspection."""
+        return None if self._cache is None else (self._cache.window, self._cache.distance)
+
+
+@dataclass(frozen=True)
+class ControlState:
+    """The key of the cycle guard: the agent's cell and heading bin. Frozen, so it hashes *and* compares
+    by value (a key with ``__hash__`` but identity equality would never match a revisit)."""
+
+    row: int
+    col: int
+    heading_bin: int
+
+
+@dataclass
+class ControllerStatus:
+    collided: bool = False  # the last FORWARD did not move
+    stuck_steps: int = 0  # consecutive collisions without a successful move
+    gave_up: bool = False  # too many bumps or cycles: choose another goal, then reset()
+    oscillating: bool = False  # the cycle guard fired on this step
+    cycles: int = 0  # times the cycle guard fired since the last reset()
+    reason: str = ""
+
+
+class Controller:
+    """Discrete actions from the bearing to the short-term goal, with collision and cycle recovery.
+
+    Positions are continuous cell coordinates ``(row, col)`` as floats (``row = (y - origin_y) / res``),
+    so the cell index is ``floor``. Call ``update`` with the new pose at the start of a step (it detects
+    collisions and marks ``collision``), plan with ``collision`` OR-ed into the obstacles, then ``act``.
+    """
+
+    def __init__(
+        self,
+        cfg: GoalVLMConfig,
+        frame_shape: tuple[int, int],
+        cycle_window: int = 60,
+        cycle_repeats: int = 3,
+        max_cycles: int = 3,
+    ) -> None:
+        self.shape = (int(frame_shape[0]), int(frame_shape[1]))
+        self.resolution_m = cfg.mapping.resolution_m
+        self.planning = cfg.planning.model_copy()
+        self.small_turn = math.radians(self.planning.small_turn_deg)
+        self.turn = math.radians(self.planning.turn_deg)
+        # Thresholds that never flip the turn direction: FORWARD within small_turn / 2; a big turn only when
+        # |bearing| > turn - small_turn / 2, so it lands inside the FORWARD band or on the same side; a small
+        # turn otherwise, which likewise never crosses past -small_turn / 2.
+        self.forward_tolerance = self.small_turn / 2.0
+        self.big_turn_above = self.turn - self.small_turn / 2.0
+        self.collision = np.zeros(self.shape, bool)
+        self.status = ControllerStatus()
+        self.cycle_window = cycle_window
+        self.cycle_repeats = cycle_repeats
+        self.max_cycles = max_cycles
+        self._history: deque[ControlState] = deque(maxlen=cycle_window)
+        self._last_pose: tuple[float, float, float] | None = None
+        self._last_action: Action | None = None
+        self._updated = False
+        self._last_turn_sign = 1
+
+    def reset(self, clear_collisions: bool = False) -> None:
+        """Forget stuck and cycle state (call when the goal changes); optionally forget collision marks."""
+        self.status = ControllerStatus()
+        self._history.clear()
+        if clear_collisions:
+            self.collision[:] = False
+
+    def state_key(self, agent_rc: tuple[float, float], heading: float) -> ControlState:
+        bins = int(round(2 * math.pi / self.small_turn))
+        b = int(round(float(wrap_angle(heading)) / self.small_turn)) % bins
+        return ControlState(int(math.floor(agent_rc[0])), int(math.floor(agent_rc[1])), b)
+
+    def update(self, agent_rc: tuple[float, float], heading: float) -> bool:
+        """Take the new pose; returns True when the previous FORWARD was blocked (and marks the map)."""
+        pose = (float(agent_rc[0]), float(agent_rc[1]), float(heading))
+        self._updated = True
+        self.status.collided = False
+        self.status.oscillating = False
+        last, action = self._last_pose, self._last_action
+        if last is not None and action == Action.FORWARD:
+            moved_m = math.hypot(pose[0] - last[0], pose[1] - last[1]) * self.resolution_m
+            if moved_m < self.planning.collision_move_threshold_m:
+                self.status.collided = True
+                self.status.stuck_steps += 1
+                self._mark_blocked(pose)
+            else:
+                self.status.stuck_steps = 0
+        key = self.state_key(agent_rc, heading)
+        self._history.append(key)
+        if sum(1 for k in self._history if k == key) >= self.cycle_repeats:
+            self.status.oscillating = True
+            self.status.cycles += 1
+            self._history.clear()
+        if self.status.stuck_steps > self.planning.max_stuck_steps or self.status.cycles > self.max_cycles:
+            self.status.gave_up = True
+        return self.status.collided
+
+    def _mark_blocked(self, pose: tuple[float, float, float]) -> None:
+        """Mark a band of cells just ahead as blocked; it widens with every further bump."""
+        radius = self.planning.agent_radius_m / self.resolution_m
+        step = self.planning.forward_step_m / self.resolution_m
+        half_width = radius * (1.0 + 0.5 * (self.status.stuck_steps - 1))
+        half_width = min(half_width, 4.0 * radius)
+        r, c, th = pose
+        fwd = np.array([math.sin(th), math.cos(th)])  # (d_row, d_col) of the heading
+        side = np.array([fwd[1], -fwd[0]])
+        ahead = np.arange(radius + 1.0, radius + step + 0.5, 0.5)
+        lateral = np.arange(-half_width, half_width + 0.25, 0.5)
+        a, l = np.meshgrid(ahead, lateral)
+        rows = np.floor(r + a * fwd[0] + l * side[0]).astype(np.int64).ravel()
+        cols = np.floor(c + a * fwd[1] + l * side[1]).astype(np.int64).ravel()
+        ok = (rows >= 0) & (rows < self.shape[0]) & (cols >= 0) & (cols < self.shape[1])
+        self.collision[rows[ok], cols[ok]] = True
+        self.collision[int(math.floor(r)), int(math.floor(c))] = False
+
+    def bearing(self, agent_rc: tuple[float, float], heading: float, target: tuple[int, int]) -> float:
+        d_row = target[0] + 0.5 - agent_rc[0]
+        d_col = target[1] + 0.5 - agent_rc[1]
+        return float(wrap_angle(math.atan2(d_row, d_col) - heading))
+
+    def act(
+        self, agent_rc: tuple[float, float], heading: float, short_term_goal: tuple[int, int], at_goal: bool
+    ) -> Action:
+        """The next action. STOP only when ``at_goal``; a short-term goal in the agent's own cell (nothing
+        to walk to, e.g. an unreachable goal) turns in place to look for a way."""
+        if not self._updated:
+            self.update(agent_rc, heading)
+        self._updated = False
+        action = self._choose(agent_rc, heading, short_term_goal, at_goal)
+        if action.is_turn:
+            self._last_turn_sign = action.turn_sign()
+        self._last_pose = (float(agent_rc[0]), float(agent_rc[1]), float(heading))
+        self._last_action = action
+        return action
+
+    def _choose(
+        self, agent_rc: tuple[float, float], heading: float, stg: tuple[int, int], at_goal: bool
+    ) -> Action:
+        if at_goal:
+            self.status.reason = "at goal"
+            return Action.STOP
+        if self.status.oscillating:
+            # break a ping-pong by committing to the last turn direction
+            self.status.reason = "cycle guard: forced turn"
+            return Action.TURN_LEFT if self._last_turn_sign > 0 else Action.TURN_RIGHT
+        here = (int(math.floor(agent_rc[0])), int(math.floor(agent_rc[1])))
+        if tuple(stg) == here:
+            self.status.reason = "short-term goal is the agent's cell: scanning"
+            return Action.TURN_LEFT
+        b = self.bearing(agent_rc, heading, stg)
+        if abs(b) > self.big_turn_above:
+            self.status.reason = f"bearing {math.degrees(b):.0f} deg: turn"
+            return Action.TURN_LEFT if b > 0 else Action.TURN_RIGHT
+        if abs(b) > self.forward_tolerance:
+            self.status.reason = f"bearing {math.degrees(b):.0f} deg: small turn"
+            return Action.TURN_LEFT_S if b > 0 else Action.TURN_RIGHT_S
+        self.status.reason = "aligned: forward"
+        return Action.FORWARD
+
+
+__all__ = [
+    "ControlState",
+    "Controller",
+    "ControllerStatus",
+    "PlanResult",
+    "Planner",
+    "agent_radius_cells",
+    "descend",
+    "disk_kernel",
+    "geodesic_distance",
+    "traversable_map",
+]
