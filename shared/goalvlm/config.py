@@ -97,6 +97,12 @@ class PolicyConfig(_Section):
         ]
     )
     memory_match_threshold: float = 0.80
+    memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
+    memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
+    landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
+    distance_weight: float = 0.0  # optional path-distance term (not in the paper; 0 = the paper's U)
+    frontier_arrival_m: float = 0.5
+    give_up_no_frontier_steps: int = 24  # no frontier and no goal for this long: STOP
     step_budget: int = 500
 
 
@@ -112,6 +118,12 @@ class DetectorConfig(_Section):
     batch_window_ms: float = 5.0
     max_batch: int = 8
     timeout_s: float = 2.0
+    device: str = "auto"  # auto (cuda when present) | cpu | cuda | cuda:N
+    seed: int = 0  # the sim backend's noise seed
+    # the server (goalvlm serve detector)
+    host: str = "127.0.0.1"
+    port: int = 8101
+    max_body_mb: float = 16.0
 
 
 class ReasonerConfig(_Section):
@@ -121,6 +133,14 @@ class ReasonerConfig(_Section):
     openai_model: str = "SpaceOM"
     checkpoint: str | None = None  # local Qwen2.5-VL-family folder
     timeout_s: float = 5.0
+    device: str = "auto"
+    prompt_version: str = "reasoner_v1"  # goalvlm/prompts/<version>.yaml
+    chain_mode: str = "all"  # all (one model call for the four stages) | chain (one call per stage)
+    openai_api_key: str | None = None
+    # the server (goalvlm serve reasoner)
+    host: str = "127.0.0.1"
+    port: int = 8102
+    max_body_mb: float = 16.0
 
 
 class SimConfig(_Section):

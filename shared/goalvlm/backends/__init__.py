@@ -23,21 +23,15 @@ class UnknownBackend(ValueError):
     """A config names a backend that does not exist."""
 
 
-def _device(requested: str | None = None) -> str:
-    if requested and requested != "auto":
-        return requested
-    try:
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    except ImportError:
-        return "cpu"
+def _device(requested: str | None) -> str | None:
+    """``None`` lets a torch backend choose (CUDA when present)."""
+    return None if requested in (None, "", "auto") else requested
 
 
 def _sim_detector(cfg: DetectorConfig) -> Detector:
     from goalvlm.sim.detector import SimDetector
 
-    return SimDetector()
+    return SimDetector(seed=cfg.seed)
 
 
 def _sam3_detector(cfg: DetectorConfig) -> Detector:
@@ -47,7 +41,7 @@ def _sam3_detector(cfg: DetectorConfig) -> Detector:
         raise ValueError("the sam3 detector needs detector.checkpoint: a local Sam3Model checkpoint folder")
     return Sam3Detector(
         checkpoint_dir=cfg.checkpoint,
-        device=_device(getattr(cfg, "device", None)),
+        device=_device(cfg.device),
         batch_window_ms=cfg.batch_window_ms,
         max_batch=cfg.max_batch,
     )
@@ -61,14 +55,23 @@ def _http_detector(cfg: DetectorConfig) -> Detector:
 
 def _prior_reasoner(cfg: ReasonerConfig) -> Reasoner:
     from goalvlm.backends.prior import PriorReasoner
+    from goalvlm.backends.prompt_chain import load_templates
 
-    return PriorReasoner()
+    return PriorReasoner(templates=load_templates(cfg.prompt_version))
 
 
 def _openai_reasoner(cfg: ReasonerConfig) -> Reasoner:
     from goalvlm.backends.openai_chat import OpenAIReasoner
+    from goalvlm.backends.prompt_chain import load_templates
 
-    return OpenAIReasoner(base_url=cfg.openai_base_url, model=cfg.openai_model, timeout_s=cfg.timeout_s)
+    return OpenAIReasoner(
+        base_url=cfg.openai_base_url,
+        model=cfg.openai_model,
+        timeout_s=cfg.timeout_s,
+        api_key=cfg.openai_api_key,
+        mode=cfg.chain_mode,
+        templates=load_templates(cfg.prompt_version),
+    )
 
 
 def _transformers_reasoner(cfg: ReasonerConfig) -> Reasoner:
@@ -76,7 +79,7 @@ def _transformers_reasoner(cfg: ReasonerConfig) -> Reasoner:
 
     if not cfg.checkpoint:
         raise ValueError("the transformers reasoner needs reasoner.checkpoint: a local Qwen2.5-VL checkpoint folder")
-    return QwenVLReasoner(checkpoint_dir=cfg.checkpoint, device=_device(getattr(cfg, "device", None)))
+    return QwenVLReasoner(checkpoint_dir=cfg.checkpoint, device=_device(cfg.device))
 
 
 def _http_reasoner(cfg: ReasonerConfig) -> Reasoner:

@@ -1,0 +1,76 @@
+"""``goalvlm serve <service> [--host H] [--port N] [--config FILE] [--log-level L]``: start one service.
+
+A service is a module under ``services/`` (the repository's process wiring, not part of the library)
+exposing ``run(cfg: GoalVLMConfig, host: str | None, port: int | None, log_level: str) -> int``; HTTP
+services also expose ``create_app(cfg)``. To add a service (agent, fusion, sim, mission, gateway), add
+its module to ``SERVICES``; services whose transport is not HTTP simply ignore ``host``/``port``.
+
+``services`` is found as a package on ``sys.path`` (run from the repository root, or ``python -m
+services.detector``); failing that, the repository root next to this installed library (an editable
+install from a clone: ``pip install -e .``) is added to the path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+SERVICES: dict[str, str] = {
+    "detector": "services.detector.app",
+    "reasoner": "services.reasoner.app",
+}
+
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def load_service_module(name: str) -> ModuleType:
+    """The module of service ``name``. Raises ``KeyError`` for a name not in ``SERVICES``."""
+    if name not in SERVICES:
+        raise KeyError(f"unknown service {name!r}; known: {sorted(SERVICES)}")
+    module = SERVICES[name]
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("services", module.rsplit(".", 1)[0], module):
+            raise
+        root = _repo_root()
+        if not (root / "services" / "__init__.py").exists() or str(root) in sys.path:
+            raise
+        sys.path.insert(0, str(root))
+        return importlib.import_module(module)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="goalvlm serve", description=__doc__.split("\n\n")[0])
+    parser.add_argument("service", help=f"one of: {', '.join(SERVICES)}")
+    parser.add_argument("--host", default=None, help="bind address (default: the config's, 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help="port (default: the config's)")
+    parser.add_argument("--config", default=None, help="YAML config file (environment GOALVLM_* overrides it)")
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    args = parser.parse_args(argv)
+    if args.service not in SERVICES:
+        print(f"goalvlm serve: unknown service {args.service!r}; known: {', '.join(SERVICES)}", file=sys.stderr)
+        return 2
+
+    from goalvlm.config import GoalVLMConfig
+
+    try:
+        cfg = GoalVLMConfig.load(args.config)
+    except (OSError, ValueError) as exc:
+        print(f"goalvlm serve: bad config: {exc}", file=sys.stderr)
+        return 2
+    module = load_service_module(args.service)
+    try:
+        return int(module.run(cfg, host=args.host, port=args.port, log_level=args.log_level) or 0)
+    except ValueError as exc:  # unknown backend, missing checkpoint setting ...
+        print(f"goalvlm serve {args.service}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
