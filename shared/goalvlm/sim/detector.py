@@ -155,6 +155,8 @@ class SimDetector:
         self.params = params or SimDetectorParams()
         if self.params.spurious_score_low > self.params.spurious_score_high:
             raise ValueError("spurious_score_low must not exceed spurious_score_high")
+        if int(seed) < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
         self._encoder = encoder
         self.seed = int(seed)
         self._bias_cache: dict[tuple[int, str, str], float] = {}
@@ -289,7 +291,8 @@ class SimDetector:
             confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
             scores = np.where(missed, 0.0, confidence * visibility)
             if spurious_draw < p.spurious_rate:
-                candidates = np.flatnonzero(scores < threshold)
+                # among instances the prompt does not fit, so the draw is the same at any threshold
+                candidates = np.flatnonzero(scores < p.spurious_score_low)
                 if candidates.size:
                     j = candidates[int(spurious_pick * candidates.size)]
                     scores[j] = p.spurious_score_low + spurious_score * (p.spurious_score_high - p.spurious_score_low)
