@@ -1,0 +1,188 @@
+import math
+
+import numpy as np
+import pytest
+from goalvlm.config import FrontierConfig
+from goalvlm.frontiers import Frontier, extract_frontiers, fill_small_pockets, nearest_frontier, random_frontier
+from goalvlm.planning import geodesic_distance, traversable_map
+
+CFG = FrontierConfig()  # K = 4, min size 10, pockets up to 20 cells filled
+
+
+def room_map() -> tuple[np.ndarray, np.ndarray]:
+    """A 30 x 40 map: one explored room, open on its right side, with a door, a narrow gap and two pockets."""
+    obstacle = np.zeros((30, 40), bool)
+    explored = np.zeros((30, 40), bool)
+    explored[5:25, 5:30] = True
+    obstacle[5, 5:30] = True  # top wall
+    obstacle[24, 5:30] = True  # bottom wall
+    obstacle[5:25, 5] = True  # left wall
+    obstacle[5, 10:22] = False  # a 12-cell door in the top wall
+    obstacle[14:18, 5] = False  # a 4-cell gap in the left wall: below the minimum size
+    explored[14:17, 20:23] = False  # a 3 x 3 unknown pocket: filled, not a frontier
+    explored[16:22, 10:16] = False  # a 6 x 6 unknown pocket: bigger than the fill size, a real frontier
+    return obstacle, explored
+
+
+def cell_set(frontier: Frontier) -> frozenset:
+    return frozenset(map(tuple, frontier.cells.tolist()))
+
+
+def test_hand_drawn_room_gives_exactly_the_expected_regions():
+    obstacle, explored = room_map()
+    found = extract_frontiers(obstacle, explored, (12, 25), CFG, max_candidates=0)
+    open_side = frozenset((r, 29) for r in range(6, 24))
+    door = frozenset((5, c) for c in range(10, 22))
+    ring = frozenset(
+        [(15, c) for c in range(10, 16)] + [(22, c) for c in range(10, 16)]
+        + [(r, 9) for r in range(16, 22)] + [(r, 16) for r in range(16, 22)]
+    )
+    assert {cell_set(f) for f in found} == {open_side, door, ring}
+    for f in found:
+        assert f.size == len(f.cells)
+        assert f.reachable
+
+
+def test_small_pockets_are_filled_and_small_regions_dropped_only_by_the_rules():
+    obstacle, explored = room_map()
+    no_fill = FrontierConfig(fill_pocket_max_cells=0)
+    found = extract_frontiers(obstacle, explored, (12, 25), no_fill, max_candidates=0)
+    pocket_ring = frozenset(
+        [(13, c) for c in range(20, 23)] + [(17, c) for c in range(20, 23)]
+        + [(r, 19) for r in range(14, 17)] + [(r, 23) for r in range(14, 17)]
+    )
+    assert pocket_ring in {cell_set(f) for f in found}
+    tiny = FrontierConfig(min_size_cells=3)
+    found = extract_frontiers(obstacle, explored, (12, 25), tiny, max_candidates=0)
+    assert frozenset((r, 6) for r in range(14, 18)) not in {cell_set(f) for f in found}  # gap cells are col 5
+    assert frozenset((r, 5) for r in range(14, 18)) in {cell_set(f) for f in found}
+
+    filled = fill_small_pockets(explored, 20)
+    assert filled[14:17, 20:23].all() and not filled[16:22, 10:16].any()
+    assert not filled[0, 0]  # the big unknown outside is not a pocket
+
+
+def test_waypoint_is_reachable_free_cell_not_the_raw_centroid():
+    obstacle, explored = room_map()
+    trav = traversable_map(obstacle, None, 0.17, 0.05)
+    found = extract_frontiers(obstacle, explored, (12, 25), CFG, traversable=trav, max_candidates=0)
+    assert len(found) == 3
+    ring = max(found, key=lambda f: f.size)
+    # the ring's centroid is the middle of the unknown pocket
+    assert ring.centroid == pytest.approx((18.5, 12.5))
+    assert not explored[round(ring.centroid[0]), round(ring.centroid[1])]
+    for f in found:
+        wr, wc = f.waypoint
+        assert explored[wr, wc] and not obstacle[wr, wc] and trav[wr, wc]
+        assert min(math.dist(f.waypoint, cell) for cell in f.cells.tolist()) <= 10
+    # a wide agent (0.30 m = 6 cells): every door cell lies inside the inflated wall, so the waypoint is a
+    # traversable cell inside the room below the door
+    wide = traversable_map(obstacle, None, 0.30, 0.05)
+    found = extract_frontiers(obstacle, explored, (12, 25), CFG, traversable=wide, max_candidates=0)
+    door = next(f for f in found if f.cells[:, 0].max() == 5)
+    assert not wide[door.cells[:, 0], door.cells[:, 1]].any()
+    assert wide[door.waypoint] and door.waypoint[0] > 5
+    assert door.reachable
+
+
+def test_distances_are_geodesic_from_the_agent():
+    obstacle, explored = room_map()
+    agent = (12, 25)
+    found = extract_frontiers(obstacle, explored, agent, CFG, max_candidates=0, resolution_m=0.05)
+    source = np.zeros_like(obstacle)
+    source[agent] = True
+    field = geodesic_distance(~obstacle, source)
+    for f in found:
+        assert f.distance_m == pytest.approx(field[f.waypoint] * 0.05)
+        assert f.priority == pytest.approx(f.size / (1.0 + f.distance_m))
+    given = extract_frontiers(obstacle, explored, agent, CFG, distance_field=field, max_candidates=0)
+    assert [f.distance_m for f in given] == [f.distance_m for f in found]
+
+
+def blocks_map() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """All explored and free except square unknown blocks: one small block near the agent, five big far ones."""
+    obstacle = np.zeros((200, 200), bool)
+    explored = np.ones((200, 200), bool)
+    agent = (100, 100)
+    explored[110:116, 100:106] = False  # near, 6 x 6: ring of 24 cells at ~0.5 m
+    for r, c in [(5, 5), (5, 85), (5, 165), (165, 5), (165, 165)]:
+        explored[r : r + 30, c : c + 30] = False  # far, 30 x 30: ring of 120 cells at 3-5 m
+    return obstacle, explored, agent
+
+
+def test_k_candidates_keep_the_nearest_and_rank_by_priority():
+    obstacle, explored, agent = blocks_map()
+    everything = extract_frontiers(obstacle, explored, agent, CFG, max_candidates=0)
+    assert len(everything) == 6
+    near = min(everything, key=lambda f: f.distance_m)
+    assert near.size == 24
+    assert near.priority < min(f.priority for f in everything if f is not near)  # lowest priority of all
+
+    kept = extract_frontiers(obstacle, explored, agent, CFG)
+    assert len(kept) == CFG.max_candidates
+    assert [f.frontier_id for f in kept] == list(range(4))
+    priorities = [f.priority for f in kept]
+    assert priorities == sorted(priorities, reverse=True)
+    assert any(f.size == 24 for f in kept)  # the nearest survives the cut
+    big = sorted((f for f in everything if f.size == 120), key=lambda f: -f.priority)
+    assert {f.waypoint for f in kept if f.size == 120} == {f.waypoint for f in big[:3]}
+
+
+def test_nearest_frontier_is_the_closest_not_the_farthest():
+    def fake(i: int, distance_m: float, size: int = 20) -> Frontier:
+        return Frontier(i, np.zeros((size, 2), np.int64), size, (0.0, 0.0), (0, 0), distance_m, size / (1 + distance_m))
+
+    frontiers = [fake(0, 5.0), fake(1, 1.0), fake(2, 3.0), fake(3, math.inf)]
+    assert nearest_frontier(frontiers).frontier_id == 1
+    assert nearest_frontier([fake(0, 2.0, 10), fake(1, 2.0, 30)]).frontier_id == 1  # tie: the larger
+    assert nearest_frontier([fake(0, math.inf)]) is None
+    assert nearest_frontier([]) is None
+
+    obstacle, explored, agent = blocks_map()
+    kept = extract_frontiers(obstacle, explored, agent, CFG)
+    assert kept[0].size == 120  # the top of the ranking is a far one ...
+    assert nearest_frontier(kept).size == 24  # ... but the nearest is the small one next to the agent
+    assert nearest_frontier(kept).distance_m == min(f.distance_m for f in kept)
+
+
+def test_random_frontier_is_seeded_and_reachable_only():
+    obstacle, explored, agent = blocks_map()
+    kept = extract_frontiers(obstacle, explored, agent, CFG)
+    a = [random_frontier(kept, np.random.default_rng(7)).frontier_id for _ in range(3)]
+    b = [random_frontier(kept, np.random.default_rng(7)).frontier_id for _ in range(3)]
+    assert a == b
+    picks = {random_frontier(kept, np.random.default_rng(s)).frontier_id for s in range(40)}
+    assert picks == set(range(4))
+    assert random_frontier([], np.random.default_rng(0)) is None
+
+
+def test_unreachable_regions_are_dropped_or_reported_inf():
+    obstacle = np.zeros((60, 60), bool)
+    explored = np.zeros((60, 60), bool)
+    explored[5:25, 5:25] = True  # the agent's area, open on the right (col 24 frontier)
+    obstacle[5, 5:25] = obstacle[24, 5:25] = obstacle[5:25, 5] = True
+    explored[35:55, 30:50] = True  # a walled area open only at its bottom, towards unknown space
+    obstacle[35, 30:50] = obstacle[35:55, 30] = obstacle[35:55, 49] = True
+    trav = explored & ~obstacle  # pessimistic: unknown space is not traversable here
+    found = extract_frontiers(obstacle, explored, (15, 15), CFG, traversable=trav, max_candidates=0)
+    assert [cell_set(f) for f in found] == [frozenset((r, 24) for r in range(6, 24))]
+    both = extract_frontiers(
+        obstacle, explored, (15, 15), CFG, traversable=trav, max_candidates=0, keep_unreachable=True
+    )
+    lost = [f for f in both if not f.reachable]
+    assert len(both) == 2 and len(lost) == 1
+    assert cell_set(lost[0]) == frozenset((54, c) for c in range(31, 49))
+    assert math.isinf(lost[0].distance_m) and lost[0].priority == 0.0
+    assert nearest_frontier(both).reachable
+
+
+def test_nothing_explored_and_bad_input():
+    obstacle = np.zeros((20, 20), bool)
+    assert extract_frontiers(obstacle, np.zeros((20, 20), bool), (3, 3), CFG) == []
+    assert extract_frontiers(obstacle, np.ones((20, 20), bool), (3, 3), CFG) == []  # all known: no frontier
+    with pytest.raises(ValueError, match="shape"):
+        extract_frontiers(obstacle, np.ones((10, 20), bool), (3, 3), CFG)
+    with pytest.raises(ValueError, match="outside"):
+        extract_frontiers(obstacle, np.ones((20, 20), bool), (30, 3), CFG)
+    with pytest.raises(ValueError):
+        extract_frontiers(obstacle, np.ones((20, 20), bool), (3, 3), CFG, max_candidates=-1)
