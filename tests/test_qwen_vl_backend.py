@@ -253,3 +253,18 @@ def test_no_torchvision_anywhere():
     assert "torchvision" not in sys.modules
     source = Path(importlib.util.find_spec("goalvlm.backends.qwen_vl").origin).read_text()
     assert "import torchvision" not in source and "from torchvision" not in source
+
+
+def test_a_chat_template_that_loses_the_image_is_a_backend_error(reasoner, monkeypatch):
+    text_only = CHATML_TEMPLATE.replace("<|vision_start|><|image_pad|><|vision_end|>", "")
+    monkeypatch.setattr(reasoner.tokenizer, "chat_template", text_only, raising=False)
+    with pytest.raises(BackendUnavailable, match="image slots"):
+        reasoner.reason(request(frame()))
+
+
+def test_registry_builds_the_transformers_backend_from_config(checkpoint):
+    from goalvlm.backends import make_reasoner
+    from goalvlm.config import ReasonerConfig
+
+    reasoner = make_reasoner(ReasonerConfig(backend="transformers", checkpoint=str(checkpoint), device="cpu"))
+    assert isinstance(reasoner, QwenVLReasoner) and reasoner.device.type == "cpu"

@@ -308,3 +308,15 @@ def test_image_ops_preprocessing_normalises_with_the_given_statistics():
     assert floats.dtype == np.uint8 and int(floats[0, 0, 0]) == 128
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         image_ops.validate_rgb(np.full((2, 2, 3), 2.0, np.float32))
+
+
+def test_registry_builds_the_sam3_backend_from_config(checkpoint):
+    from goalvlm.backends import make_detector
+    from goalvlm.config import DetectorConfig
+
+    det = make_detector(DetectorConfig(backend="sam3", checkpoint=str(checkpoint), device="cpu", max_batch=3))
+    try:
+        assert isinstance(det, Sam3Detector) and det._batcher.max_batch == 3
+        assert len(det.detect(image(4), ["bed"], threshold=0.0)) == NUM_QUERIES
+    finally:
+        det.close()

@@ -195,8 +195,11 @@ class QwenVLReasoner:
         ids = self.tokenizer(self.render_chat(messages), add_special_tokens=False).input_ids
         pad_positions = [i for i, t in enumerate(ids) if t == self.image_token_id]
         n_images = 0 if image_grid_thw is None else int(image_grid_thw.shape[0])
-        if len(pad_positions) != n_images:
-            raise ValueError(f"the rendered chat holds {len(pad_positions)} image slots for {n_images} images")
+        if len(pad_positions) != n_images:  # the checkpoint's chat template does not place images as Qwen does
+            raise BackendUnavailable(
+                f"the rendered chat holds {len(pad_positions)} image slots for {n_images} images; "
+                f"check the chat template in {self.checkpoint_dir}"
+            )
         expanded: list[int] = []
         cursor = 0
         for image_index, position in enumerate(pad_positions):
@@ -237,6 +240,6 @@ class QwenVLReasoner:
                     "image_grid_thw": grid.tolist() if grid is not None else None,
                     "new_tokens": int(new_tokens.numel()),
                 }
-        except (RuntimeError, IndexError) as exc:  # out of memory, driver errors, a broken checkpoint
+        except Exception as exc:  # out of memory, driver errors, a broken checkpoint: not the caller's fault
             raise BackendUnavailable(f"transformers reasoner generation failed: {type(exc).__name__}: {exc}") from exc
         return self.tokenizer.decode(new_tokens, skip_special_tokens=True)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from goalvlm.backends import image_ops
-from goalvlm.backends.batching import MicroBatcher
+from goalvlm.backends.batching import BatcherClosed, MicroBatcher
 from goalvlm.perception import BackendUnavailable, Detection, GroundTruth
 
 log = logging.getLogger(__name__)
@@ -27,12 +27,18 @@ _DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch
 
 
 def resolve_device_and_dtype(device: str | None, dtype: str | torch.dtype | None) -> tuple[torch.device, torch.dtype]:
-    """GPU and half precision when CUDA is there, CPU and float32 otherwise, unless told."""
+    """GPU and half precision when CUDA is there, CPU and float32 otherwise, unless told.
+
+    The half type is bfloat16 where the GPU has it (float16's range overflows in some attention blocks of
+    these models), float16 on older GPUs.
+    """
     dev = torch.device(device) if device else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise BackendUnavailable(f"device {dev} requested but CUDA is not available")
     if dtype is None:
-        return dev, torch.float16 if dev.type == "cuda" else torch.float32
+        if dev.type != "cuda":
+            return dev, torch.float32
+        return dev, torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     if isinstance(dtype, str):
         if dtype not in _DTYPES:
             raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
@@ -173,9 +179,11 @@ class Sam3Detector:
             return self._batcher(job, timeout=self.request_timeout_s)
         except TimeoutError as exc:
             raise BackendUnavailable(f"sam3 detector did not answer within {self.request_timeout_s:.0f} s") from exc
-        except (ValueError, BackendUnavailable):
+        except BatcherClosed as exc:
+            raise BackendUnavailable("sam3 detector is closed") from exc
+        except BackendUnavailable:
             raise
-        except Exception as exc:  # a failed forward pass (out of memory, driver error...) is the backend's fault
+        except Exception as exc:  # the input was validated: a failure now (out of memory...) is the backend's
             raise BackendUnavailable(f"sam3 forward pass failed: {type(exc).__name__}: {exc}") from exc
 
     @staticmethod
