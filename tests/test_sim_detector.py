@@ -147,6 +147,12 @@ def test_deterministic_and_independent_of_other_prompts(encoder):
     assert a == run(SimDetector(encoder=encoder, seed=4), ["sofa"])
     assert a == run(SimDetector(encoder=encoder, seed=4), ["bed", "sofa", "mug"])
     assert a != run(SimDetector(encoder=encoder, seed=5), ["sofa"])
+    # the threshold only filters: it does not change the draw
+    detector = SimDetector(encoder=encoder, seed=4)
+    for gt in frames:
+        low = [(d.prompt, d.score, d.box) for d in detector.detect(None, CATEGORIES, 0.05, gt)]
+        high = [(d.prompt, d.score, d.box) for d in detector.detect(None, CATEGORIES, 0.3, gt)]
+        assert high == [item for item in low if item[1] >= 0.3]
 
 
 def test_parameters_are_named_and_validated(encoder):
