@@ -1,0 +1,177 @@
+"""``goalvlm eval``: evaluate a policy on generated GOAT-style episodes, in parallel, resumably.
+
+    goalvlm eval --split val --episodes 50 --agents 2 --workers 2 --out runs/NAME
+    goalvlm eval compare runs/A runs/B ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from goalvlm.evaluation.store import RunStore
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="goalvlm eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--first", type=int, default=0, help="index of the first episode of the split")
+    p.add_argument("--seed", type=int, default=None,
+                   help="draw episodes from this generator seed instead of the split default")
+    p.add_argument("--agents", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", required=True)
+    p.add_argument("--policy", default="goalvlm", choices=["goalvlm", "nearest-frontier", "random"])
+    p.add_argument("--no-reasoning", action="store_true", help="ablation: frontier utility from the value map only")
+    p.add_argument("--no-memory", action="store_true", help="ablation: no object memory across subtasks")
+    p.add_argument("--allocation", default="greedy", choices=["greedy", "optimal", "none"])
+    p.add_argument("--detector", default="sim", help="detector backend: sim | sam3 | http")
+    p.add_argument("--reasoner", default="prior", help="reasoner backend: prior | openai | transformers | http")
+    p.add_argument("--config", default=None, help="YAML config file (environment overrides it)")
+    p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: config, 500)")
+    p.add_argument("--trajectory-pictures", type=int, default=3, help="episodes to draw on the map")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def git_revision() -> str:
+    try:
+        root = Path(__file__).resolve().parents[3]
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0:
+            return "unknown"
+        return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Everything that changes the results; stored in the run folder and checked on resume."""
+    return {
+        "split": args.split,
+        "seed": args.seed,
+        "agents": args.agents,
+        "policy": args.policy,
+        "reasoning": not args.no_reasoning,
+        "memory": not args.no_memory,
+        "allocation": args.allocation,
+        "detector": args.detector,
+        "reasoner": args.reasoner,
+        "config": str(Path(args.config).resolve()) if args.config else None,
+        "step_budget": args.step_budget,
+    }
+
+
+def _worker_init() -> None:
+    # each worker is one core's worth of work: no nested thread pools fighting over 2 cores
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def _run_one(job: tuple[int, dict[str, Any], str, bool]) -> dict[str, Any]:
+    index, options, out, draw = job
+    from goalvlm.evaluation.runner import run_episode_job
+
+    record = run_episode_job(index, options, draw_trajectory=draw)
+    RunStore(out).write_episode(record["episode_id"], record)
+    return record
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    from goalvlm.evaluation.runner import episode_id_for
+
+    store = RunStore(args.out)
+    options = run_options(args)
+    store.check_config(options)
+    indices = list(range(args.first, args.first + args.episodes))
+    todo = [i for i in indices if not store.is_done(episode_id_for(options, i))]
+    done_before = len(indices) - len(todo)
+    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures) for i in todo]
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    records = [r for r in store.load_episodes() if r.get("index") in set(indices)]
+    n_sub = sum(len(r["subtasks"]) for r in records)
+    n_succ = sum(int(s["success"]) for r in records for s in r["subtasks"])
+    t0 = time.time()
+    progress = Progress(
+        TextColumn("[bold]eval[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
+        TextColumn("{task.fields[subtasks]} subtasks  SR {task.fields[sr]}"), TimeElapsedColumn(),
+        TextColumn("ETA"), TimeRemainingColumn(), disable=args.quiet, transient=False,
+    )
+    with progress:
+        task = progress.add_task("eval", total=len(indices), completed=done_before, subtasks=n_sub,
+                                 sr=f"{n_succ / n_sub:.3f}" if n_sub else "-")
+        if jobs:
+            workers = max(1, min(args.workers, len(jobs)))
+            ctx = mp.get_context("spawn")  # no forked torch/embree state
+            if workers == 1:
+                _worker_init()
+                results = map(_run_one, jobs)
+                pool = None
+            else:
+                pool = ctx.Pool(workers, initializer=_worker_init, maxtasksperchild=None)
+                results = pool.imap_unordered(_run_one, jobs)
+            try:
+                for record in results:
+                    records.append(record)
+                    n_sub += len(record["subtasks"])
+                    n_succ += sum(int(s["success"]) for s in record["subtasks"])
+                    progress.update(task, advance=1, subtasks=n_sub, sr=f"{n_succ / max(n_sub, 1):.3f}")
+            except KeyboardInterrupt:
+                if pool is not None:
+                    pool.terminate()
+                print(f"\ninterrupted; finished episodes are kept in {store.root}, re-run to resume",
+                      file=sys.stderr)
+                return 130
+            finally:
+                if pool is not None:
+                    pool.close()
+                    pool.join()
+    from goalvlm.evaluation.report import write_reports
+
+    summary = write_reports(store, options, args=vars(args), revision=git_revision(),
+                            wall_s=time.time() - t0, indices=indices)
+    m = summary["metrics"]
+    print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {m['DTG']:.2f} m  "
+          f"({m['subtasks']} subtasks, {m['episodes']} episodes) -> {store.root / 'report.md'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "compare":
+        from goalvlm.evaluation.report import compare_main
+
+        return compare_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1 or args.agents < 1 or args.workers < 1:
+        print("goalvlm eval: --episodes, --agents and --workers must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        return evaluate(args)
+    except ValueError as exc:
+        print(f"goalvlm eval: {exc}", file=sys.stderr)
+        return 2

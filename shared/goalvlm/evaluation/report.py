@@ -1,0 +1,216 @@
+"""Run folder -> ``results.json``, ``subtasks.csv``, ``report.md`` with the paper's tables and figures,
+and ``goalvlm eval compare`` for side-by-side (ablation) tables."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
+from goalvlm.metrics import DTG_BANDS, EpisodeResult, aggregate
+
+SUBTASK_COLUMNS = [
+    "episode_id", "position", "category", "kind", "goal_text", "success", "spl", "dtg", "geodesic_start",
+    "path_length", "steps", "stop_reason", "num_agents", "matched_instance",
+]
+
+
+def method_label(options: dict[str, Any]) -> str:
+    label = options.get("policy", "goalvlm")
+    flags = []
+    if label == "goalvlm":
+        if not options.get("reasoning", True):
+            flags.append("no reasoning")
+        if not options.get("memory", True):
+            flags.append("no memory")
+        if options.get("allocation", "greedy") != "greedy":
+            flags.append(f"{options['allocation']} allocation")
+    text = f"{label} N={options.get('agents', 1)}"
+    return text + (f" ({', '.join(flags)})" if flags else "")
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "inf" if isinstance(x, float) and math.isinf(x) else f"{x:.{digits}f}"
+
+
+def _bar_chart(path: Path, labels: list[str], values: list[float], title: str, ylabel: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(labels) + 2), 4))
+    ax.bar(range(len(labels)), values, color="#3a7bd5")
+    ax.set_xticks(range(len(labels)), labels, rotation=70, ha="right", fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _line_chart(path: Path, xs: list[int], ys: list[float], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot([x + 1 for x in xs], ys, marker="o")
+    ax.set_xlabel("subtask position in the episode")
+    ax.set_ylabel("SR")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_reports(
+    store: RunStore,
+    options: dict[str, Any],
+    args: dict[str, Any] | None = None,
+    revision: str = "unknown",
+    wall_s: float | None = None,
+    indices: list[int] | None = None,
+) -> dict[str, Any]:
+    records = store.load_episodes()
+    if indices is not None:
+        wanted = set(indices)
+        records = [r for r in records if r.get("index") in wanted]
+    records.sort(key=lambda r: r.get("index", 0))
+    episodes = [EpisodeResult.from_dict(r) for r in records]
+    agg = aggregate(episodes)
+    metrics = {
+        "SR": agg["SR"], "SPL": agg["SPL"], "DTG": agg["DTG"], "subtasks": agg["num_subtasks"],
+        "episodes": agg["num_episodes"],
+    }
+    steps_total = sum(r.get("agent_steps", 0) for r in records)
+    compute_s = sum(r.get("wall_s", 0.0) for r in records)
+    summary = {
+        "method": method_label(options),
+        "options": options,
+        "command_args": args or {},
+        "git_revision": revision,
+        "episode_seeds": [{"episode_id": r["episode_id"], "index": r.get("index"), "seed": r.get("seed")}
+                          for r in records],
+        "metrics": metrics,
+        "aggregate": agg,
+        "timing": {"wall_s_this_invocation": wall_s, "episode_compute_s": compute_s,
+                   "agent_steps": steps_total,
+                   "agent_steps_per_s_per_worker": steps_total / compute_s if compute_s else None},
+    }
+    atomic_write_json(store.root / "results.json", summary)
+
+    lines = []
+    for r in records:
+        for s in r["subtasks"]:
+            lines.append({k: s.get(k) for k in SUBTASK_COLUMNS})
+    csv_path = store.root / "subtasks.csv"
+    tmp = csv_path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=SUBTASK_COLUMNS)
+        writer.writeheader()
+        writer.writerows(lines)
+    tmp.replace(csv_path)
+
+    figures = store.root / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    cats = sorted(agg["per_category"].items(), key=lambda kv: (-kv[1]["SR"], kv[0]))
+    _bar_chart(figures / "sr_per_category.png", [c for c, _ in cats], [v["SR"] for _, v in cats],
+               f"SR per category ({method_label(options)})", "SR")
+    pos = agg["by_position"]
+    _line_chart(figures / "sr_by_position.png", [p["position"] for p in pos], [p["SR"] for p in pos],
+                f"SR by subtask position ({method_label(options)})")
+    atomic_write_text(store.root / "report.md", render_markdown(summary, records))
+    return summary
+
+
+def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> str:
+    agg = summary["aggregate"]
+    m = summary["metrics"]
+    out = [f"# Evaluation: {summary['method']}", ""]
+    o = summary["options"]
+    out += [f"split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, detector `{o['detector']}`, "
+            f"reasoner `{o['reasoner']}`, allocation `{o['allocation']}`, git `{summary['git_revision']}`", ""]
+    out += ["## Main results", "", "| Method | N | SR | SR 95% CI | SPL | SPL 95% CI | DTG (m) | episodes perfect |",
+            "|---|---|---|---|---|---|---|---|"]
+    sr_lo, sr_hi = agg["SR_ci95"]
+    spl_lo, spl_hi = agg["SPL_ci95"]
+    out.append(f"| {summary['method']} | {o['agents']} | {_fmt(agg['SR'])} | [{_fmt(sr_lo)}, {_fmt(sr_hi)}] | "
+               f"{_fmt(agg['SPL'])} | [{_fmt(spl_lo)}, {_fmt(spl_hi)}] | {_fmt(agg['DTG'], 2)} | "
+               f"{_fmt(agg['episode_success'])} |")
+    out += ["", "## Success categories (episodes)", "", "| category | count | fraction |", "|---|---|---|"]
+    for name, v in agg["episode_categories"].items():
+        out.append(f"| {name} | {v['count']} | {_fmt(v['fraction'])} |")
+    out += ["", "## Failure breakdown by distance to goal at termination", "",
+            "| DTG band | failures | fraction of failures |", "|---|---|---|"]
+    for name, _, _ in DTG_BANDS:
+        v = agg["failure_dtg_bands"][name]
+        out.append(f"| {name} | {v['count']} | {_fmt(v['fraction'])} |")
+    out += ["", "Stop reasons: " + ", ".join(f"{k} {v}" for k, v in agg["stop_reasons"].items()), ""]
+    out += ["## SR by subtask kind", "", "| kind | n | SR | SPL |", "|---|---|---|---|"]
+    for k, v in agg["per_kind"].items():
+        out.append(f"| {k} | {v['n']} | {_fmt(v['SR'])} | {_fmt(v['SPL'])} |")
+    out += ["", "## Per-category SR", "", "![SR per category](figures/sr_per_category.png)", "",
+            "| category | n | SR | SPL |", "|---|---|---|---|"]
+    for c, v in sorted(agg["per_category"].items(), key=lambda kv: (-kv[1]["n"], kv[0])):
+        out.append(f"| {c} | {v['n']} | {_fmt(v['SR'])} | {_fmt(v['SPL'])} |")
+    out += ["", "## SR by subtask position", "", "![SR by position](figures/sr_by_position.png)", "",
+            "| position | n | SR | SPL |", "|---|---|---|---|"]
+    for p in agg["by_position"]:
+        out.append(f"| {p['position'] + 1} | {p['n']} | {_fmt(p['SR'])} | {_fmt(p['SPL'])} |")
+    pictures = [r for r in records if r.get("trajectory_picture")]
+    if pictures:
+        out += ["", "## Trajectories", ""]
+        for r in pictures:
+            out += [f"### {r['episode_id']}", "", f"![trajectory]({r['trajectory_picture']})", ""]
+    t = summary["timing"]
+    if t.get("agent_steps_per_s_per_worker"):
+        out += ["", f"Throughput: {t['agent_steps']} agent steps, "
+                    f"{t['agent_steps_per_s_per_worker']:.1f} agent steps/s per worker."]
+    out += ["", "## Definitions", ""]
+    out += [f"- **{k}**: {v}" for k, v in agg["definitions"].items()]
+    return "\n".join(out) + "\n"
+
+
+def compare_table(folders: list[Path]) -> str:
+    rows = []
+    for folder in folders:
+        path = folder / "results.json"
+        if not path.exists():
+            raise ValueError(f"{folder} has no results.json (run goalvlm eval --out {folder} first)")
+        s = json.loads(path.read_text())
+        a = s["aggregate"]
+        rows.append((s["method"], str(folder), a))
+    head = ("| Method | run | subtasks | SR | SR 95% CI | SPL | SPL 95% CI | DTG (m) | perfect | partial | failure |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for method, folder, a in rows:
+        ec = a["episode_categories"]
+        lines.append(
+            f"| {method} | {folder} | {a['num_subtasks']} | {_fmt(a['SR'])} | [{_fmt(a['SR_ci95'][0])}, "
+            f"{_fmt(a['SR_ci95'][1])}] | {_fmt(a['SPL'])} | [{_fmt(a['SPL_ci95'][0])}, {_fmt(a['SPL_ci95'][1])}] | "
+            f"{_fmt(a['DTG'], 2)} | {_fmt(ec['perfect']['fraction'])} | {_fmt(ec['partial']['fraction'])} | "
+            f"{_fmt(ec['failure']['fraction'])} |"
+        )
+    return "\n".join(lines)
+
+
+def compare_main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="goalvlm eval compare", description="side-by-side table of eval runs")
+    p.add_argument("runs", nargs="+", type=Path)
+    args = p.parse_args(argv)
+    try:
+        print(compare_table(args.runs))
+    except ValueError as exc:
+        print(f"goalvlm eval compare: {exc}", file=sys.stderr)
+        return 2
+    return 0

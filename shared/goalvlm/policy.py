@@ -1,0 +1,543 @@
+"""The GoalVLM agent policy (the paper's Algorithm 1) as a step function, plus the baselines.
+
+One ``NavigationAgent`` per robot. A step has three phases, so a team can coordinate between them (in
+process, see ``Team``; or over Zenoh, where the fusion broker does the middle part):
+
+1. ``perceive(obs)`` -- map update, detection of the goal and the landmark vocabulary, GoalProjector
+   (``N_confirm`` consecutive consistent detections), value-map update with the step's confidence ``c_t``,
+   and the object memory.
+2. ``propose(fused)`` -- only when the agent needs a new frontier: frontier candidates (up to K) on the
+   fused map and their utilities ``U = (1-w) s_vlm + w v_ucb`` (the policy decides what they are).
+3. ``act(fused, assigned)`` -- approach a confirmed (or remembered) goal and STOP within the success
+   radius, or plan with FMM to the assigned frontier; the discrete controller gives the action.
+
+Every decision is inspectable in ``agent.state`` (mode, goal, frontier, why, degraded backends).
+
+Policies (``PolicyConfig.name``): ``goalvlm`` (reasoner + value map), ``nearest-frontier`` (Yamauchi:
+utility is minus the path distance), ``random`` (a random reachable frontier). All of them detect and
+approach the goal the same way, so comparisons isolate the exploration strategy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import cv2
+import numpy as np
+
+from goalvlm.actions import Action
+from goalvlm.config import GoalVLMConfig
+from goalvlm.coordination import allocate, fuse_maps
+from goalvlm.frontiers import Frontier, extract_frontiers
+from goalvlm.geometry import CameraIntrinsics, MapFrame, wrap_angle
+from goalvlm.goal_projector import GoalProjector
+from goalvlm.mapping import EXPLORED, OBSTACLE, VISITED, SemanticMap
+from goalvlm.memory import MemoryEntry, ObjectMemory
+from goalvlm.perception import (
+    BackendUnavailable,
+    Detection,
+    Detector,
+    FrontierQuery,
+    GroundTruth,
+    Reasoner,
+    ReasonRequest,
+)
+from goalvlm.planning import Controller, Planner, disk_kernel, geodesic_distance, traversable_map
+from goalvlm.value_map import ValueMap
+
+POLICIES = ("goalvlm", "nearest-frontier", "random")
+
+
+class Mode(StrEnum):
+    EXPLORE = "explore"
+    APPROACH = "approach"
+    STOP = "stop"
+
+
+@dataclass
+class AgentObservation:
+    rgb: np.ndarray | None
+    depth: np.ndarray
+    pose: tuple[float, float, float]
+    intrinsics: CameraIntrinsics
+    step: int = 0
+    ground_truth: GroundTruth | None = None  # only the sim detector reads it
+    camera_height_m: float | None = None
+
+
+@dataclass
+class AgentState:
+    """What the agent is doing and why (published on the bus, drawn in reports)."""
+
+    agent_id: int
+    mode: Mode = Mode.EXPLORE
+    goal_text: str = ""
+    goal_world: tuple[float, float] | None = None
+    goal_source: str | None = None  # "detector" | "memory"
+    frontier_id: int | None = None
+    frontier_world: tuple[float, float] | None = None
+    why: str = "no task"
+    degraded: dict[str, str] = field(default_factory=dict)
+    replans: int = 0
+    steps: int = 0
+    last_action: Action | None = None
+    detections: int = 0
+    memory_hits: int = 0
+    memory_rejections: int = 0
+
+
+@dataclass
+class Proposal:
+    """An agent's frontier candidates and their utilities for allocation."""
+
+    agent_id: int
+    frontiers: list[Frontier]
+    utilities: np.ndarray  # (len(frontiers),) in [0, 1]
+    reason_backend: str = ""
+
+
+class NavigationAgent:
+    """One robot's mapper + GoalProjector + value map + frontier scoring + FMM planner + controller.
+
+    All state is per instance (no class attributes are mutated), so agents never leak into each other.
+    ``memory`` may be shared by a team (it is the team's object memory).
+    """
+
+    def __init__(
+        self,
+        cfg: GoalVLMConfig,
+        agent_id: int = 0,
+        detector: Detector | None = None,
+        reasoner: Reasoner | None = None,
+        memory: ObjectMemory | None = None,
+        frame: MapFrame | None = None,
+        seed: int = 0,
+    ) -> None:
+        if cfg.policy.name not in POLICIES:
+            raise ValueError(f"unknown policy {cfg.policy.name!r}, expected one of {POLICIES}")
+        self.cfg = cfg
+        self.agent_id = agent_id
+        self.detector = detector
+        self.reasoner = reasoner
+        self.memory = memory
+        self.frame = frame if frame is not None else MapFrame.from_config(cfg.mapping)
+        self.map = SemanticMap(cfg, self.frame)
+        self.value_map = ValueMap(cfg, self.frame)
+        self.projector = GoalProjector(cfg, self.frame)
+        self.planner = Planner(cfg, self.frame.shape)
+        self.controller = Controller(cfg, self.frame.shape)
+        self.rng = np.random.default_rng(seed + 7919 * agent_id)
+        self.state = AgentState(agent_id=agent_id)
+        self.res = self.frame.resolution_m
+        self._pose: tuple[float, float, float] | None = None
+        self._target: Frontier | None = None
+        self._target_utility = 0.0
+        self._steps_since_replan = 0
+        self._no_frontier_steps = 0
+        self._memory_goal: MemoryEntry | None = None
+        self._memory_look_steps = 0
+        self._visible_labels: list[str] = []
+        self._last_scores: dict[int, float] = {}
+        self._fused: np.ndarray | None = None
+        self._stop_kernel = disk_kernel(max(1, int(round(cfg.planning.stop_radius_m / self.res))))
+
+    # ------------------------------------------------------------------ task
+    def start_subtask(self, goal_text: str) -> None:
+        """A new target. Maps, value map evidence of *space* and the memory persist; goal state resets."""
+        if not goal_text or not goal_text.strip():
+            raise ValueError("goal text must be a non-empty string")
+        self.state.goal_text = goal_text.strip()
+        self.state.mode = Mode.EXPLORE
+        self.state.goal_world = None
+        self.state.goal_source = None
+        self.state.why = "new subtask"
+        self.projector.reset()
+        self.value_map.reset()  # the value map is goal-specific: c_t scored this goal's plausibility
+        self.controller.reset(clear_collisions=False)
+        self.planner.reset()
+        self._target = None
+        self._steps_since_replan = 0
+        self._no_frontier_steps = 0
+        self._memory_goal = None
+        self._memory_look_steps = 0
+        if self.memory is not None and self.cfg.policy.use_memory:
+            matches = [m for m in self.memory.query(self.state.goal_text) if not m.rejected]
+            if matches:
+                self._memory_goal = matches[0]
+                self.state.memory_hits += 1
+
+    # ------------------------------------------------------------------ phase 1
+    def perceive(self, obs: AgentObservation) -> None:
+        self._pose = obs.pose
+        self.state.steps += 1
+        self._steps_since_replan += 1
+        self.map.update(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
+        self.map.mark_visited(obs.pose)
+        self._mark_seen_free_space(obs)
+        detections = self._detect(obs)
+        goal_dets = [d for d in detections if d.prompt == self.state.goal_text]
+        best = max(goal_dets, key=lambda d: d.score, default=None)
+        obstacle = self.map.obstacle_mask()
+        goal_obs = None
+        if best is not None:
+            goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
+                                              camera_height_m=obs.camera_height_m)
+        confirmed = self.projector.observe(best.score if best is not None else 0.0, goal_obs)
+        if confirmed is not None:
+            self.state.goal_world = confirmed.centroid_world
+            self.state.goal_source = "detector"
+        self._remember(detections, obs, obstacle)
+        self._visible_labels = sorted({d.prompt for d in detections if d.prompt != self.state.goal_text})
+        confidence = self._step_confidence(best)
+        self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
+                              camera_height_m=obs.camera_height_m)
+
+    def _mark_seen_free_space(self, obs: AgentObservation) -> None:
+        """Cells between the camera and the first return of every column were looked through: explored.
+
+        With the camera at 1.31 m and a 68 deg vertical field of view the floor is first seen ~1.9 m ahead,
+        so points alone leave a blind ring around the agent that would stay a frontier forever.
+        """
+        (r0, r1, c0, c1), weights = self.value_map.visible_cone(
+            obs.depth, obs.pose, obs.intrinsics, self.map.obstacle_mask(), camera_height_m=obs.camera_height_m)
+        if r0 == r1:
+            return
+        seen = weights > 0
+        explored = self.map.grid[EXPLORED, r0:r1, c0:c1]
+        explored[seen] = 1.0
+
+    def _detect(self, obs: AgentObservation) -> list[Detection]:
+        if self.detector is None or obs.rgb is None:
+            return []
+        prompts = [self.state.goal_text]
+        if self.memory is not None:
+            prompts += [p for p in self.cfg.policy.landmark_vocabulary if p != self.state.goal_text]
+        try:
+            dets = self.detector.detect(obs.rgb, prompts, self.cfg.goal.detection_threshold, obs.ground_truth)
+        except BackendUnavailable as exc:
+            self.state.degraded["detector"] = str(exc) or "unavailable"
+            return []
+        self.state.degraded.pop("detector", None)
+        self.state.detections += len(dets)
+        return dets
+
+    def _remember(self, detections: list[Detection], obs: AgentObservation, obstacle: np.ndarray) -> None:
+        if self.memory is None:
+            return
+        for det in detections:
+            if det.score < self.cfg.goal.detection_threshold:
+                continue
+            projected = self.projector.project(det.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
+                                               camera_height_m=obs.camera_height_m)
+            if projected is None or not projected.accepted:
+                continue
+            x, y = projected.centroid_world
+            self.memory.add(det.prompt, x, y, min(1.0, float(det.score)), step=obs.step)
+
+    def _step_confidence(self, best_goal: Detection | None) -> float:
+        """``c_t``: the reasoner's gate (is the target plausibly here) or, without reasoning, the detector."""
+        det = 0.0 if best_goal is None else float(best_goal.score)
+        if self.cfg.policy.name != "goalvlm" or not self.cfg.policy.use_reasoning or self.reasoner is None:
+            return float(np.clip(det, 0.0, 1.0))
+        try:
+            result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=[],
+                                                        visible_labels=self._visible_labels))
+        except BackendUnavailable as exc:
+            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+            return float(np.clip(det, 0.0, 1.0))
+        if result.degraded:
+            self.state.degraded["reasoner"] = result.reason or "degraded answer"
+        else:
+            self.state.degraded.pop("reasoner", None)
+        return float(np.clip(max(det, result.gate), 0.0, 1.0))
+
+    # ------------------------------------------------------------------ phase 2
+    def needs_frontier(self) -> bool:
+        if self.state.mode != Mode.EXPLORE or self._approach_target() is not None:
+            return False
+        if self._target is None or self.controller.status.gave_up:
+            return True
+        if self._steps_since_replan >= self.cfg.policy.replan_period_steps:
+            return True
+        return self._arrived(self._target.waypoint) or not self._still_frontier(self._target)
+
+    def propose(self, fused: np.ndarray) -> Proposal:
+        """Frontier candidates on the fused map and this agent's utility for each (see module docstring)."""
+        self._fused = fused
+        agent_cell = self._agent_cell()
+        obstacle = fused[OBSTACLE] > 0.5
+        explored = fused[EXPLORED] > 0.5
+        trav = traversable_map(obstacle, fused[VISITED] > 0.5, self.cfg.planning.agent_radius_m, self.res,
+                               self.controller.collision)
+        trav[agent_cell] = True
+        source = np.zeros(trav.shape, bool)
+        source[agent_cell] = True
+        dist = geodesic_distance(trav, source)
+        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, dist, self.res)
+        if not frontiers:
+            return Proposal(self.agent_id, [], np.zeros(0))
+        name = self.cfg.policy.name
+        if name == "nearest-frontier":
+            d = np.array([f.distance_m for f in frontiers])
+            return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
+        if name == "random":
+            return Proposal(self.agent_id, frontiers, self.rng.random(len(frontiers)))
+        return self._goalvlm_utilities(frontiers)
+
+    def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
+        waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
+        v_ucb = self.value_map.score_points(waypoints)
+        w = self.cfg.policy.vlm_weight_complement
+        s_vlm = None
+        backend = ""
+        if self.cfg.policy.use_reasoning and self.reasoner is not None:
+            s_vlm, backend = self._frontier_scores(frontiers)
+        if s_vlm is None:
+            utilities = v_ucb
+        else:
+            # s_vlm is a distribution over the K candidates; scale to [0, 1] like the min-max-normalised UCB
+            s = s_vlm / max(float(s_vlm.max()), 1e-9)
+            utilities = (1.0 - w) * s + w * v_ucb
+        dw = self.cfg.policy.distance_weight
+        if dw > 0:
+            d = np.array([f.distance_m for f in frontiers])
+            utilities = (1.0 - dw) * utilities + dw * (1.0 - d / (d.max() + 1e-6))
+        return Proposal(self.agent_id, frontiers, np.asarray(utilities, dtype=np.float64), backend)
+
+    def _frontier_scores(self, frontiers: list[Frontier]) -> tuple[np.ndarray | None, str]:
+        x, y, th = self._pose
+        queries = []
+        for f in frontiers:
+            fx, fy = self.frame.cell_to_world(*f.waypoint)
+            landmarks = [] if self.memory is None else self.memory.labels_near(float(fx), float(fy),
+                                                                               self.cfg.policy.landmark_radius_m)
+            bearing = float(wrap_angle(math.atan2(float(fy) - y, float(fx) - x) - th))
+            queries.append(FrontierQuery(f.frontier_id, f.distance_m, bearing, landmarks))
+        try:
+            result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=queries,
+                                                        visible_labels=self._visible_labels))
+        except BackendUnavailable as exc:
+            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+            return None, ""
+        scores = np.array([result.frontier_scores.get(f.frontier_id, 0.0) for f in frontiers], dtype=np.float64)
+        if not np.all(np.isfinite(scores)) or scores.sum() <= 0:
+            return None, result.backend
+        self._last_scores = dict(result.frontier_scores)
+        return scores / scores.sum(), result.backend
+
+    def assign(self, frontier: Frontier | None, utility: float = 0.0) -> None:
+        """Take the frontier the team allocated (or ``None`` when there is none)."""
+        if frontier is not None and (self._target is None or frontier.waypoint != self._target.waypoint):
+            self.controller.reset(clear_collisions=False)
+            self.planner.reset()
+        self._target = frontier
+        self._target_utility = utility
+        self._steps_since_replan = 0
+        self.state.replans += 1
+        if frontier is None:
+            self.state.frontier_id = None
+            self.state.frontier_world = None
+        else:
+            fx, fy = self.frame.cell_to_world(*frontier.waypoint)
+            self.state.frontier_id = frontier.frontier_id
+            self.state.frontier_world = (float(fx), float(fy))
+
+    # ------------------------------------------------------------------ phase 3
+    def act(self, fused: np.ndarray | None = None) -> Action:
+        if self._pose is None:
+            raise RuntimeError("perceive() must be called before act()")
+        if self.state.mode == Mode.STOP:
+            return Action.STOP
+        grid = fused if fused is not None else self.map.grid
+        obstacle = grid[OBSTACLE] > 0.5
+        visited = grid[VISITED] > 0.5
+        rc = self._agent_rc()
+        self.controller.update(rc, self._pose[2])
+        approach = self._approach_target()
+        if approach is not None:
+            action = self._approach(approach, obstacle, visited, rc)
+        else:
+            action = self._explore(obstacle, visited, rc)
+        self.state.last_action = action
+        if action == Action.STOP:
+            self.state.mode = Mode.STOP
+        return action
+
+    def _approach_target(self) -> tuple[str, np.ndarray] | None:
+        """The goal cells to approach: the confirmed detection, else a remembered instance."""
+        confirmed = self.projector.confirmed
+        if confirmed is not None:
+            rows, cols = confirmed.cells
+            return "detector", np.stack([rows, cols], axis=1)
+        if self._memory_goal is not None:
+            r, c = self.frame.world_to_cell(self._memory_goal.x, self._memory_goal.y)
+            return "memory", np.array([[int(r), int(c)]])
+        return None
+
+    def _approach(self, target: tuple[str, np.ndarray], obstacle: np.ndarray, visited: np.ndarray,
+                  rc: tuple[float, float]) -> Action:
+        source, cells = target
+        self.state.mode = Mode.APPROACH
+        cells = cells[self.frame.in_bounds(cells[:, 0], cells[:, 1])]
+        goal = np.zeros(self.frame.shape, np.uint8)
+        goal[cells[:, 0], cells[:, 1]] = 1
+        d_cells = np.min(np.hypot(cells[:, 0] + 0.5 - rc[0], cells[:, 1] + 0.5 - rc[1])) if len(cells) else math.inf
+        near = d_cells * self.res
+        if source == "detector":
+            self.state.goal_source = "detector"
+            self.state.goal_world = self.projector.confirmed.centroid_world
+            if near <= self.cfg.planning.stop_radius_m:
+                self.state.why = f"confirmed goal {near:.2f} m away: STOP"
+                return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
+        else:
+            self.state.goal_source = "memory"
+            self.state.goal_world = self._memory_goal.xy
+            if near <= self.cfg.policy.memory_arrival_radius_m:
+                # remembered instance should be in view now: look around until the detector confirms it
+                self._memory_look_steps += 1
+                if self._memory_look_steps > self.cfg.policy.memory_look_steps:
+                    self.memory.mark_rejected(self._memory_goal)
+                    self.state.memory_rejections += 1
+                    self._memory_goal = None
+                    self.state.why = "remembered instance not confirmed on approach: explore"
+                    self.state.mode = Mode.EXPLORE
+                    return self._explore(obstacle, visited, rc)
+                self.state.why = "at remembered instance: looking for confirmation"
+                return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
+        # plan to free cells within the stop radius of the goal; cells of the object itself are obstacles
+        region = cv2.dilate(goal, self._stop_kernel) > 0
+        plan = self.planner.plan(obstacle, visited, self._agent_cell(), region | (goal > 0),
+                                 collision=self.controller.collision)
+        self.state.why = f"approach {source} goal, {near:.2f} m (path {plan.distance_m:.2f} m)"
+        if not plan.reachable and source == "memory":
+            self.memory.mark_rejected(self._memory_goal)
+            self._memory_goal = None
+            self.state.mode = Mode.EXPLORE
+            return self._explore(obstacle, visited, rc)
+        return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    def _explore(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
+        self.state.mode = Mode.EXPLORE
+        self.state.goal_world = None
+        target = self._target
+        if target is None:
+            self._no_frontier_steps += 1
+            if self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps:
+                self.state.why = "no frontier left and no goal: STOP (give up)"
+                return Action.STOP
+            self.state.why = "no frontier: scanning"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
+        self._no_frontier_steps = 0
+        plan = self.planner.plan(obstacle, visited, self._agent_cell(), target.waypoint,
+                                 collision=self.controller.collision)
+        if not plan.reachable:
+            self._target = None  # re-allocated next step
+            self.state.why = "frontier became unreachable"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
+        self.state.why = (f"explore frontier {target.frontier_id} (U={self._target_utility:.2f}, "
+                          f"path {plan.distance_m:.1f} m)")
+        return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    # ------------------------------------------------------------------ helpers
+    def _agent_rc(self) -> tuple[float, float]:
+        x, y, _ = self._pose
+        return ((y - self.frame.oy) / self.res, (x - self.frame.ox) / self.res)
+
+    def _agent_cell(self) -> tuple[int, int]:
+        r, c = self._agent_rc()
+        n = self.frame.size_cells
+        return (min(max(int(math.floor(r)), 0), n - 1), min(max(int(math.floor(c)), 0), n - 1))
+
+    def _arrived(self, cell: tuple[int, int]) -> bool:
+        r, c = self._agent_rc()
+        return math.hypot(cell[0] + 0.5 - r, cell[1] + 0.5 - c) * self.res <= self.cfg.policy.frontier_arrival_m
+
+    def _still_frontier(self, frontier: Frontier) -> bool:
+        """A frontier whose unknown neighbourhood got explored is no longer worth the trip."""
+        grid = self._fused if self._fused is not None else self.map.grid
+        r, c = frontier.waypoint
+        k = 6
+        patch = grid[EXPLORED, max(r - k, 0): r + k + 1, max(c - k, 0): c + k + 1]
+        return bool((patch < 0.5).any())
+
+
+class Team:
+    """N agents on the in-process fast path: shared object memory, max-fused map, frontier allocation.
+
+    The distributed runtime does the same with the fusion broker in the middle; this is the evaluator's.
+    """
+
+    def __init__(self, agents: list[NavigationAgent], allocation: str = "greedy") -> None:
+        if not agents:
+            raise ValueError("a team needs at least one agent")
+        self.agents = agents
+        self.allocation = allocation
+        self.fused: np.ndarray | None = None
+
+    def start_subtask(self, goal_text: str) -> None:
+        for a in self.agents:
+            a.start_subtask(goal_text)
+
+    def step(self, observations: list[AgentObservation]) -> list[Action]:
+        if len(observations) != len(self.agents):
+            raise ValueError(f"{len(observations)} observations for {len(self.agents)} agents")
+        for agent, obs in zip(self.agents, observations, strict=True):
+            agent.perceive(obs)
+        self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
+        # a goal confirmed by one agent is known to all (shared fused map and memory)
+        self._share_goal()
+        needing = [a for a in self.agents if a.needs_frontier()]
+        if needing:
+            self._allocate(needing)
+        return [a.act(self.fused) for a in self.agents]
+
+    def _share_goal(self) -> None:
+        confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
+        if not confirmed:
+            return
+        best = max(confirmed, key=lambda g: g.score)
+        for a in self.agents:
+            if a.projector.confirmed is None:
+                a.projector._confirmed = best  # noqa: SLF001 -- the team shares one confirmed goal
+
+    def _allocate(self, needing: list[NavigationAgent]) -> None:
+        proposals = [a.propose(self.fused) for a in needing]
+        # the team's candidate set: every proposed frontier, de-duplicated by waypoint proximity
+        union: list[Frontier] = []
+        for p in proposals:
+            for f in p.frontiers:
+                if not any(_close(f, g, 10) for g in union):
+                    union.append(f)
+        # frontiers already held by agents that are not replanning are taken, with their neighbours
+        held = [a._target for a in self.agents if a not in needing and a._target is not None]
+        radius = needing[0].cfg.coordination.neighbour_radius_m / needing[0].res
+        free = [f for f in union if not any(_close(f, h, radius) for h in held)] or union
+        if not free:
+            for a in needing:
+                a.assign(None)
+            return
+        util = np.full((len(needing), len(free)), -1.0)
+        for i, p in enumerate(proposals):
+            for f, u in zip(p.frontiers, p.utilities, strict=True):
+                for j, g in enumerate(free):
+                    if _close(f, g, 10):
+                        util[i, j] = max(util[i, j], float(u))
+        cells = np.array([f.waypoint for f in free], dtype=np.float64)
+        method = self.allocation if len(needing) > 1 else "none"
+        picks = allocate(method, util, cells, radius)
+        for agent, j, row in zip(needing, picks, util, strict=True):
+            if j is None or j < 0 or row[j] < 0:
+                own = proposals[needing.index(agent)]
+                if own.frontiers:
+                    k = int(np.argmax(own.utilities))
+                    agent.assign(own.frontiers[k], float(own.utilities[k]))
+                else:
+                    agent.assign(None)
+            else:
+                agent.assign(free[j], float(row[j]))
+
+
+def _close(a: Frontier, b: Frontier, radius_cells: float) -> bool:
+    return math.hypot(a.waypoint[0] - b.waypoint[0], a.waypoint[1] - b.waypoint[1]) <= radius_cells

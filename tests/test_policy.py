@@ -1,0 +1,175 @@
+"""The agent policy end to end on an analytic two-room world (no simulator, no servers)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from goalvlm.actions import Action
+from goalvlm.config import GoalVLMConfig
+from goalvlm.geometry import CameraIntrinsics
+from goalvlm.perception import BackendUnavailable, Detection
+from goalvlm.policy import AgentObservation, Mode, NavigationAgent, Team
+from goalvlm.synthetic import Box, render_depth, room_boxes
+
+GOAL = Box(0.15, 1.3, 0.75, 1.9, 0.0, 1.6)  # the "refrigerator", behind the dividing wall
+
+
+def world_boxes() -> list[Box]:
+    walls = room_boxes(-3.0, -2.0, 3.0, 2.0)
+    # a dividing wall at x = 0 with a 1.0 m door between y = -0.5 and 0.5
+    walls += [Box(-0.05, -2.0, 0.05, -0.5), Box(-0.05, 0.5, 0.05, 2.0)]
+    return walls + [GOAL]
+
+
+class BoxWorld:
+    """Kinematics for the test: discrete actions, a blocked forward step does not move."""
+
+    def __init__(self, cfg: GoalVLMConfig, poses: list[tuple[float, float, float]]):
+        self.cfg = cfg
+        self.poses = list(poses)
+        self.boxes = world_boxes()
+        self.intr = CameraIntrinsics.from_config(cfg.camera)
+
+    def free(self, x: float, y: float) -> bool:
+        r = self.cfg.planning.agent_radius_m
+        return all(not (b.lo[0] - r < x < b.hi[0] + r and b.lo[1] - r < y < b.hi[1] + r) for b in self.boxes)
+
+    def observe(self, i: int) -> tuple[AgentObservation, np.ndarray]:
+        depth, ids = render_depth(self.intr, self.poses[i], self.cfg.camera.height_m, self.boxes)
+        rgb = np.zeros((*depth.shape, 3), np.uint8)
+        return AgentObservation(rgb=rgb, depth=depth, pose=self.poses[i], intrinsics=self.intr), ids
+
+    def step(self, i: int, action: Action) -> None:
+        x, y, th = self.poses[i]
+        if action == Action.FORWARD:
+            nx, ny = x + 0.25 * math.cos(th), y + 0.25 * math.sin(th)
+            if all(self.free(x + f * (nx - x), y + f * (ny - y)) for f in (0.5, 1.0)):
+                x, y = nx, ny
+        elif action.is_turn:
+            deg = 30.0 if action in (Action.TURN_LEFT, Action.TURN_RIGHT) else 10.0
+            th = th + action.turn_sign() * math.radians(deg)
+        self.poses[i] = (x, y, th)
+
+
+class GoalBoxDetector:
+    """Ground-truth detection of the goal box (instance id len(boxes)) -- the policy's detector input."""
+
+    name = "test-oracle"
+
+    def __init__(self, goal_id: int, label: str = "refrigerator"):
+        self.goal_id = goal_id
+        self.label = label
+        self.ids: np.ndarray | None = None
+        self.calls = 0
+
+    def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+        self.calls += 1
+        mask = self.ids == self.goal_id
+        if self.label not in prompts or mask.sum() < 15:
+            return []
+        rows, cols = np.nonzero(mask)
+        box = (int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1)
+        return [Detection(prompt=self.label, score=0.9, box=box, mask=mask)]
+
+
+class DownDetector:
+    name = "down"
+
+    def detect(self, *args, **kwargs):
+        raise BackendUnavailable("detector server unreachable")
+
+
+def small_cfg(policy: str = "nearest-frontier") -> GoalVLMConfig:
+    cfg = GoalVLMConfig()
+    cfg.mapping.map_size_cells = 200  # 10 m: enough for the 6 x 4 m world, fast
+    cfg.policy.name = policy
+    return cfg
+
+
+def run(cfg: GoalVLMConfig, n_agents: int, detector_factory, max_steps: int = 300):
+    starts = [(-2.0, -1.0 + 0.6 * i, 0.0) for i in range(n_agents)]
+    world = BoxWorld(cfg, starts)
+    detectors = [detector_factory() for _ in range(n_agents)]
+    agents = [NavigationAgent(cfg, i, detector=detectors[i]) for i in range(n_agents)]
+    team = Team(agents)
+    team.start_subtask("refrigerator")
+    for step in range(max_steps):
+        observations = []
+        for i, det in enumerate(detectors):
+            obs, ids = world.observe(i)
+            obs.step = step
+            if isinstance(det, GoalBoxDetector):
+                det.ids = ids
+            observations.append(obs)
+        actions = team.step(observations)
+        if Action.STOP in actions:
+            return world, agents, step, actions.index(Action.STOP)
+        for i, a in enumerate(actions):
+            world.step(i, a)
+    return world, agents, max_steps, None
+
+
+def dist_to_goal(x: float, y: float) -> float:
+    dx = max(GOAL.lo[0] - x, 0.0, x - GOAL.hi[0])
+    dy = max(GOAL.lo[1] - y, 0.0, y - GOAL.hi[1])
+    return math.hypot(dx, dy)
+
+
+def test_single_agent_finds_goal_in_other_room_and_stops_within_success_radius():
+    cfg = small_cfg()
+    goal_id = len(world_boxes())
+    world, agents, steps, stopper = run(cfg, 1, lambda: GoalBoxDetector(goal_id))
+    assert stopper == 0, f"no STOP within the budget ({agents[0].state.why})"
+    x, y, _ = world.poses[0]
+    assert dist_to_goal(x, y) <= cfg.goal.success_radius_m
+    assert x > 0.0  # it went through the door
+    assert agents[0].state.mode == Mode.STOP and agents[0].state.goal_source == "detector"
+
+
+def test_two_agents_share_the_goal_and_one_stops():
+    cfg = small_cfg()
+    goal_id = len(world_boxes())
+    world, agents, steps, stopper = run(cfg, 2, lambda: GoalBoxDetector(goal_id))
+    assert stopper is not None
+    x, y, _ = world.poses[stopper]
+    assert dist_to_goal(x, y) <= cfg.goal.success_radius_m
+    # agents are independent objects: no shared planner, controller or map state
+    assert agents[0].map.grid is not agents[1].map.grid
+    assert agents[0].controller.collision is not agents[1].controller.collision
+    assert agents[0].state is not agents[1].state
+
+
+def test_detector_down_degrades_and_keeps_exploring():
+    cfg = small_cfg()
+    world, agents, steps, stopper = run(cfg, 1, DownDetector, max_steps=40)
+    assert stopper is None
+    assert "detector" in agents[0].state.degraded
+    assert agents[0].state.mode == Mode.EXPLORE
+    # it explored: the map grew well beyond the first view
+    assert agents[0].map.explored_mask().sum() > 1500
+    assert world.poses[0][:2] != (-2.0, -1.0)
+
+
+def test_goal_requires_two_consistent_detections():
+    cfg = small_cfg()
+    goal_id = len(world_boxes())
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])  # already facing the goal
+    det = GoalBoxDetector(goal_id)
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask("refrigerator")
+    obs, det.ids = world.observe(0)
+    agent.perceive(obs)
+    assert agent.projector.confirmed is None
+    obs, det.ids = world.observe(0)
+    agent.perceive(obs)
+    assert agent.projector.confirmed is not None
+    gx, gy = agent.projector.confirmed.centroid_world
+    assert 0.05 < gx < 0.85 and 1.2 < gy < 2.0
+
+
+def test_unknown_policy_is_refused():
+    cfg = small_cfg("frontier-magic")
+    with pytest.raises(ValueError, match="unknown policy"):
+        NavigationAgent(cfg)
