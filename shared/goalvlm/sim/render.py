@@ -1,0 +1,324 @@
+"""RGB, metric depth and instance ids of a scene, by ray casting with Embree (``embreex``).
+
+Camera model and axes are exactly those of :mod:`goalvlm.geometry`: an OpenCV optical frame at
+``camera_height`` above the agent's floor point, pitched by ``elevation`` (positive looks up), turned to
+the heading ``theta``. The intrinsics may have two focal lengths (``fx != fz``): rendering straight at
+the processed 160 x 120 with the paper's intrinsics gives the frame that rendering 360 x 640 and resizing
+would give, at a fraction of the cost.
+
+Image conventions:
+
+* ``depth`` is ``z`` along the optical axis in metres (not the ray length); ``0.0`` where a ray hits
+  nothing (out of a window, past ``max_range_m``) -- the same "invalid" value real sensors use.
+* ``instance_ids``: ``0`` = structure (walls, floors, ceilings) or nothing hit; ``> 0`` = the scene's
+  object instances; ``< 0`` = other agents: agent ``k`` is ``agent_instance_id(k) = -(k + 1)``.
+* ``rgb``: the face colour, Lambert-shaded by one fixed light plus ambient, times a procedural value
+  noise of the world position so surfaces have texture (which a detector and a captioner need).
+
+Other agents are vertical cylinders intersected analytically in numpy and composed by nearest depth, so
+the Embree scene is built once per scene and never rebuilt per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from embreex import mesh_construction, rtcore_scene
+
+from goalvlm.geometry import CameraIntrinsics
+
+# a fixed, slightly oblique light from above so that walls of different orientation differ in shade
+LIGHT_DIRECTION = np.array([0.45, 0.25, 0.86], np.float32) / np.linalg.norm([0.45, 0.25, 0.86])
+AMBIENT = 0.45
+DIFFUSE = 0.55
+MISS_RGB = (150, 180, 205)  # what a ray that leaves the house (through a window) sees: a pale sky
+NO_HIT_RANGE_M = 1.0e4
+# face_material codes of the scene contract, and how much of a mirror's / pane's own colour is seen
+MATERIAL_MIRROR, MATERIAL_GLASS = 1, 2
+MIRROR_TINT = 0.15
+GLASS_TINT = 0.35
+SECONDARY_OFFSET_M = 1e-3
+
+# distinct colours of the agents' bodies (agent k uses AGENT_COLORS[k % len])
+AGENT_COLORS = np.array(
+    [[230, 120, 20], [20, 140, 230], [200, 30, 160], [40, 190, 60], [240, 220, 30], [120, 60, 220]], np.float32
+)
+
+
+def agent_instance_id(agent_id: int) -> int:
+    """The instance id under which agent ``agent_id`` appears in other agents' instance images."""
+    if agent_id < 0:
+        raise ValueError(f"agent ids are non-negative, got {agent_id}")
+    return -(agent_id + 1)
+
+
+def agent_id_from_instance(instance_id: int) -> int | None:
+    """The agent behind a (negative) instance id, ``None`` for scene instances and structure."""
+    return -instance_id - 1 if instance_id < 0 else None
+
+
+@dataclass(frozen=True)
+class OtherAgent:
+    """An agent body as seen by others: a vertical cylinder standing on the floor."""
+
+    x: float
+    y: float
+    radius: float
+    height: float
+    agent_id: int = 0
+
+
+@dataclass
+class Frame:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis, 0 = no hit
+    instance_ids: np.ndarray  # (H, W) int32, see module doc
+
+
+def camera_rotation(theta: float, elevation: float = 0.0) -> np.ndarray:
+    """``R`` with ``v_world = R @ v_cam`` for an optical-frame vector (see :mod:`goalvlm.geometry`)."""
+    # optical (x right, y down, z forward) -> body (x forward, y left, z up)
+    cam_to_body = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    ce, se = math.cos(elevation), math.sin(elevation)
+    pitch = np.array([[ce, 0.0, -se], [0.0, 1.0, 0.0], [se, 0.0, ce]])  # positive elevation tilts forward up
+    ct, st = math.cos(theta), math.sin(theta)
+    yaw = np.array([[ct, -st, 0.0], [st, ct, 0.0], [0.0, 0.0, 1.0]])
+    return yaw @ pitch @ cam_to_body
+
+
+def _shade_of(cos_light: np.ndarray) -> np.ndarray:
+    """Half-Lambert ("wrapped") diffuse term: every orientation gets its own shade, none goes black."""
+    return (AMBIENT + DIFFUSE * (0.5 + 0.5 * cos_light) ** 2).astype(np.float32)
+
+
+def _lattice_noise(points: np.ndarray, cell_m: float) -> np.ndarray:
+    """Per-lattice-cell pseudo-random values in [0, 1) of world points (a cheap, deterministic texture)."""
+    # int32 arithmetic wraps on purpose (it is a hash); int64 would be twice as slow
+    cells = np.floor(points * np.float32(1.0 / cell_m)).astype(np.int32)
+    h = (cells[:, 0] * np.int32(73856093)) ^ (cells[:, 1] * np.int32(19349663)) ^ (cells[:, 2] * np.int32(83492791))
+    h = (h ^ (h >> 13)) * np.int32(1274126177)
+    return ((h >> 7) & 0xFFFF).astype(np.float32) * np.float32(1.0 / 65536.0)
+
+
+def _parse_agents(other_agents: Sequence) -> list[OtherAgent]:
+    parsed = []
+    for k, a in enumerate(other_agents):
+        if isinstance(a, OtherAgent):
+            parsed.append(a)
+            continue
+        vals = tuple(a)
+        if len(vals) not in (4, 5):
+            raise ValueError(f"other agent {k}: expected (x, y, radius, height[, agent_id]), got {a!r}")
+        x, y, r, h = (float(v) for v in vals[:4])
+        if r <= 0 or h <= 0:
+            raise ValueError(f"other agent {k}: radius and height must be positive, got {r}, {h}")
+        parsed.append(OtherAgent(x, y, r, h, int(vals[4]) if len(vals) == 5 else k))
+    return parsed
+
+
+class Renderer:
+    """Renders one scene for one set of intrinsics. Build once, call :meth:`render` per frame.
+
+    ``scene`` needs ``mesh`` (trimesh, world frame, z up), ``face_instance`` (n_faces,) int and
+    ``face_color`` (n_faces, 3) uint8 -- the :class:`goalvlm.sim.scene.Scene` contract.
+    """
+
+    def __init__(self, scene, intr: CameraIntrinsics, max_range_m: float | None = None,
+                 texture_strength: float = 0.3):
+        mesh = scene.mesh
+        faces = np.asarray(mesh.faces)
+        n_faces = len(faces)
+        if n_faces == 0:
+            raise ValueError("scene mesh has no faces")
+        face_instance = np.asarray(scene.face_instance, dtype=np.int32)
+        face_color = np.asarray(scene.face_color)
+        if face_instance.shape != (n_faces,):
+            raise ValueError(f"face_instance has shape {face_instance.shape}, mesh has {n_faces} faces")
+        if face_color.shape != (n_faces, 3):
+            raise ValueError(f"face_color has shape {face_color.shape}, expected ({n_faces}, 3)")
+        if not 0.0 <= texture_strength < 1.0:
+            raise ValueError("texture_strength must be in [0, 1)")
+        self.intr = intr
+        self.max_range_m = float(max_range_m) if max_range_m else NO_HIT_RANGE_M
+        self.texture_strength = float(texture_strength)
+
+        self._embree = rtcore_scene.EmbreeScene()
+        triangles = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float32)[faces])
+        mesh_construction.TriangleMesh(self._embree, triangles)
+
+        # Both sides of every face pre-lit (walls are seen from both rooms); index [side, face].
+        # The extra last entry (index n_faces) is what a miss (primID -1) gathers.
+        normals = np.asarray(mesh.face_normals, dtype=np.float32)
+        lambert = normals @ LIGHT_DIRECTION
+        shade_front, shade_back = _shade_of(lambert), _shade_of(-lambert)
+        color = face_color.astype(np.float32)
+        miss = np.asarray(MISS_RGB, np.float32)[None]
+        # flat (2 * (n_faces + 1), 3): row side * (n_faces + 1) + face, so one np.take gathers a frame
+        self._lit = np.concatenate([
+            np.concatenate([color * shade_front[:, None], miss]),
+            np.concatenate([color * shade_back[:, None], miss]),
+        ]).astype(np.float32)
+        self._normals = np.concatenate([normals, np.zeros((1, 3), np.float32)])
+        self._face_instance = np.concatenate([face_instance, np.zeros(1, np.int32)])
+        material = getattr(scene, "face_material", None)
+        material = np.zeros(n_faces, np.uint8) if material is None else np.asarray(material, np.uint8)
+        if material.shape != (n_faces,):
+            raise ValueError(f"face_material has shape {material.shape}, expected ({n_faces},)")
+        self._material = np.concatenate([material, np.zeros(1, np.uint8)])
+        self._has_special = bool((material == MATERIAL_MIRROR).any() or (material == MATERIAL_GLASS).any())
+
+        # optical-frame ray of every pixel with unit z: Embree's t along it *is* the z-depth
+        uu, vv = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
+        self._dirs_cam = np.stack(
+            [(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fz, np.ones_like(uu)], axis=-1
+        ).reshape(-1, 3).astype(np.float32)
+        n = intr.width * intr.height
+        self._origins = np.zeros((n, 3), np.float32)
+        self._tmax = np.full(n, self.max_range_m, np.float32)
+
+    @property
+    def num_pixels(self) -> int:
+        return self.intr.width * self.intr.height
+
+    def camera_rays(self, pose: tuple[float, float, float], camera_height: float, elevation: float = 0.0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World origin ``(3,)``, per-pixel directions ``(H*W, 3)`` (unit optical z, not unit length) and the
+        world-from-camera rotation ``(3, 3)``."""
+        x, y, theta = (float(v) for v in pose)
+        rot = camera_rotation(theta, elevation).astype(np.float32)
+        return np.array([x, y, camera_height], np.float32), self._dirs_cam @ rot.T, rot
+
+    def render(
+        self,
+        pose: tuple[float, float, float],
+        camera_height: float,
+        elevation: float = 0.0,
+        other_agents: Sequence = (),
+    ) -> Frame:
+        """One frame from ``pose = (x, y, theta)``; ``other_agents``: ``OtherAgent`` or
+        ``(x, y, radius, height[, agent_id])`` tuples (agent id defaults to the list index)."""
+        if len(pose) != 3 or not all(math.isfinite(float(v)) for v in (*pose, camera_height, elevation)):
+            raise ValueError(f"pose (x, y, theta), camera height and elevation must be finite, got {pose}, "
+                             f"{camera_height}, {elevation}")
+        agents = _parse_agents(other_agents)
+        origin, dirs, rot = self.camera_rays(pose, camera_height, elevation)
+        self._origins[:] = origin
+        hits = self._embree.run(self._origins, dirs, dists=self._tmax.copy(), output=1)
+        prim, hit, t = self._hit_faces(hits)
+        depth = np.where(hit, t, np.float32(0.0))
+        ids = self._face_instance[prim]
+        rgb = self._shade(prim, hit, hits["Ng"], dirs, origin + dirs * depth[:, None])
+        if self._has_special:
+            self._mirror_and_glass(prim, hit, t, dirs, origin, depth, rgb)
+
+        for agent in agents:
+            self._compose_agent(agent, origin, rot, dirs, depth, ids, rgb, hit)
+
+        h, w = self.intr.height, self.intr.width
+        return Frame(
+            rgb=rgb.astype(np.uint8).reshape(h, w, 3),  # every colour is <= 255 by construction
+            depth=depth.reshape(h, w),
+            instance_ids=ids.reshape(h, w),
+        )
+
+    def _hit_faces(self, hits: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Face index per ray (``n_faces`` -- the miss entry -- where nothing was hit), hit mask, ``t``."""
+        prim = hits["primID"]
+        hit = prim >= 0
+        return np.where(hit, prim, len(self._face_instance) - 1), hit, hits["tfar"]
+
+    def _shade(self, prim: np.ndarray, hit: np.ndarray, ng: np.ndarray, dirs: np.ndarray,
+               points: np.ndarray) -> np.ndarray:
+        """Float RGB ``(n, 3)`` of ray hits: pre-lit face colour of the side met, times the texture."""
+        # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
+        back = np.einsum("ij,ij->i", ng, dirs) > 0
+        rgb = np.take(self._lit, prim + back * len(self._face_instance), axis=0)
+        if self.texture_strength > 0:
+            noise = 0.6 * _lattice_noise(points, 0.07) + 0.4 * _lattice_noise(points, 0.31)
+            texture = np.float32(1.0 - self.texture_strength) + np.float32(self.texture_strength) * noise
+            rgb *= np.where(hit, texture, np.float32(1.0))[:, None]
+        return rgb
+
+    def _mirror_and_glass(self, prim: np.ndarray, hit: np.ndarray, t: np.ndarray, dirs: np.ndarray,
+                          origin: np.ndarray, depth: np.ndarray, rgb: np.ndarray) -> None:
+        """One secondary ray for mirror and glass pixels, as a real RGB-D sensor sees them: a mirror shows
+        (and ranges) the reflected room at the folded path length, a pane of glass is mostly transparent to
+        colour and fully to depth. The instance id stays the mirror's / pane's."""
+        material = self._material[prim]
+        sel = np.flatnonzero(hit & ((material == MATERIAL_MIRROR) | (material == MATERIAL_GLASS)))
+        if len(sel) == 0:
+            return
+        d = dirs[sel]
+        p = origin + d * t[sel, None]
+        is_mirror = material[sel] == MATERIAL_MIRROR
+        n = self._normals[prim[sel]]
+        # reflection keeps |d|, so the second t is in the same units and t1 + t2 is the virtual z-depth
+        d2 = np.where(is_mirror[:, None], d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n, d).astype(np.float32)
+        step = SECONDARY_OFFSET_M / np.linalg.norm(d2, axis=1)
+        o2 = (p + d2 * step[:, None]).astype(np.float32)
+        hits = self._embree.run(o2, d2, dists=np.full(len(sel), self.max_range_m, np.float32), output=1)
+        prim2, hit2, t2 = self._hit_faces(hits)
+        rgb2 = self._shade(prim2, hit2, hits["Ng"], d2, o2 + d2 * t2[:, None])
+        keep = np.where(is_mirror, MIRROR_TINT, GLASS_TINT).astype(np.float32)[:, None]
+        rgb[sel] = keep * rgb[sel] + (1.0 - keep) * rgb2
+        depth[sel] = np.where(hit2, t[sel] + step + t2, np.float32(0.0))
+
+    def _agent_pixels(self, agent: OtherAgent, origin: np.ndarray, rot: np.ndarray) -> np.ndarray | None:
+        """Flat indices of the pixels that can see the agent's cylinder (its projected bounding box), all
+        pixels when the box reaches behind the camera, ``None`` when it is out of view."""
+        r = agent.radius
+        corners = np.array([[agent.x + sx * r, agent.y + sy * r, z]
+                            for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, agent.height)], np.float32)
+        cam = (corners - origin) @ rot  # rows are R^T (p - o)
+        intr = self.intr
+        if (cam[:, 2] <= 1e-3).any():
+            return np.arange(self.num_pixels)
+        u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+        v = intr.fz * cam[:, 1] / cam[:, 2] + intr.cy
+        u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, intr.width)
+        v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, intr.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        rows, cols = np.mgrid[v0:v1, u0:u1]
+        return (rows * intr.width + cols).ravel()
+
+    def _compose_agent(self, agent: OtherAgent, origin: np.ndarray, rot: np.ndarray, dirs: np.ndarray,
+                       depth: np.ndarray, ids: np.ndarray, rgb: np.ndarray, hit: np.ndarray) -> None:
+        """Intersect the rays near the agent with its cylinder (side and top cap), keep the nearer surface."""
+        px, py, oz = float(origin[0]) - agent.x, float(origin[1]) - agent.y, float(origin[2])
+        if px * px + py * py <= agent.radius * agent.radius:
+            return  # the camera is inside this body: nothing sensible to draw
+        idx = self._agent_pixels(agent, origin, rot)
+        if idx is None:
+            return
+        d = dirs[idx]
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        a = dx * dx + dy * dy
+        b = 2.0 * (px * dx + py * dy)
+        c = px * px + py * py - agent.radius * agent.radius
+        disc = b * b - 4.0 * a * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t_side = (-b - np.sqrt(disc)) / (2.0 * a)
+            z_side = oz + t_side * dz
+            side_ok = (disc >= 0) & (a > 1e-12) & (t_side > 0) & (z_side >= 0.0) & (z_side <= agent.height)
+            t_cap = (agent.height - oz) / dz
+            cap_x, cap_y = px + t_cap * dx, py + t_cap * dy
+            cap_ok = (oz > agent.height) & (dz < 0) & (cap_x * cap_x + cap_y * cap_y <= agent.radius ** 2)
+        t_agent = np.where(side_ok, t_side, np.where(cap_ok, t_cap, np.inf)).astype(np.float32)
+        nearer = np.isfinite(t_agent) & (~hit[idx] | (t_agent < depth[idx]))
+        if not nearer.any():
+            return
+        sel = idx[nearer]
+        tt, on_side = t_agent[nearer], side_ok[nearer]
+        normal = np.zeros((len(sel), 3), np.float32)
+        normal[:, 0] = np.where(on_side, (px + tt * dx[nearer]) / agent.radius, 0.0)
+        normal[:, 1] = np.where(on_side, (py + tt * dy[nearer]) / agent.radius, 0.0)
+        normal[:, 2] = np.where(on_side, 0.0, 1.0)
+        shade = _shade_of(normal @ LIGHT_DIRECTION)
+        depth[sel] = tt
+        ids[sel] = agent_instance_id(agent.agent_id)
+        rgb[sel] = AGENT_COLORS[agent.agent_id % len(AGENT_COLORS)][None] * shade[:, None]
+        hit[sel] = True

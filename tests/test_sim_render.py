@@ -1,0 +1,165 @@
+import math
+
+import numpy as np
+import pytest
+from goalvlm.config import CameraConfig
+from goalvlm.geometry import CameraIntrinsics, depth_to_world
+from goalvlm.sim.render import OtherAgent, Renderer, agent_id_from_instance, agent_instance_id, camera_rotation
+from goalvlm.sim.scene import make_box_room_scene
+
+H_CAM = 1.31
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_box_room_scene()  # inner walls at x, y = +-2; objects only in y < 0
+
+
+@pytest.fixture(scope="module")
+def intr():
+    return CameraIntrinsics.from_config(CameraConfig())  # the paper's 160 x 120, fx != fz
+
+
+@pytest.fixture(scope="module")
+def renderer(scene, intr):
+    return Renderer(scene, intr)
+
+
+def test_wall_two_metres_ahead_has_z_depth_two_everywhere_on_the_middle_row(renderer, intr):
+    f = renderer.render((0.0, 0.0, 0.0), H_CAM)
+    mid = intr.height // 2
+    assert f.depth.shape == (intr.height, intr.width) and f.depth.dtype == np.float32
+    np.testing.assert_allclose(f.depth[mid - 1:mid + 1, intr.width // 2 - 1:intr.width // 2 + 1], 2.0, atol=1e-4)
+    # off-centre the ray is longer than 2 m, but depth is z along the optical axis
+    ray_len = 2.0 * math.hypot(1.0, (0 - intr.cx) / intr.fx)
+    assert ray_len > 2.1
+    np.testing.assert_allclose(f.depth[mid, [0, intr.width - 1]], 2.0, atol=1e-4)
+    assert (f.instance_ids[mid] == 0).all()
+
+
+def test_depth_back_projects_onto_the_surfaces_with_the_geometry_convention(renderer, intr):
+    # facing +y: the wall is at y = 2, image right is world +x, the floor is at z = 0
+    pose = (0.8, -0.2, math.pi / 2)
+    f = renderer.render(pose, H_CAM)
+    pts = depth_to_world(f.depth, intr, pose, H_CAM)
+    mid = intr.height // 2
+    np.testing.assert_allclose(pts[mid, :, 1], 2.0, atol=1e-3)
+    assert pts[mid, 0, 0] < pose[0] - 0.5 < pose[0] + 0.5 < pts[mid, -1, 0]  # facing +y, right is +x
+    floor = (pts[..., 2] < 0.3) & (pts[..., 1] < 1.95)
+    assert floor[-1].all()  # the bottom row sees the floor
+    np.testing.assert_allclose(pts[floor][:, 2], 0.0, atol=1e-3)
+
+
+def test_elevation_tilts_the_view_up(renderer, intr):
+    level = renderer.render((0.0, 0.0, 0.0), H_CAM)
+    up = renderer.render((0.0, 0.0, 0.0), H_CAM, elevation=math.radians(20))
+    pts_up = depth_to_world(up.depth, intr, (0.0, 0.0, 0.0), H_CAM, math.radians(20))
+    mid = intr.height // 2
+    # the centre ray rises at 20 deg: it meets the wall x = 2 at 1.31 + 2 tan(20 deg)
+    centre = pts_up[mid - 1:mid + 1, intr.width // 2 - 1:intr.width // 2 + 1].reshape(-1, 3).mean(0)
+    assert centre[0] == pytest.approx(2.0, abs=1e-3)
+    assert centre[2] == pytest.approx(H_CAM + 2.0 * math.tan(math.radians(20)), abs=0.03)
+    assert (level.depth != up.depth).any()
+
+
+def test_instance_ids_match_the_scene(scene, renderer, intr):
+    pose = (1.0, 0.3, math.radians(-150))  # looking back across the table, mug and fridge side
+    f = renderer.render(pose, H_CAM)
+    seen = set(np.unique(f.instance_ids).tolist())
+    assert {0, 2} <= seen and seen <= {0, *scene.instances}
+    pts = depth_to_world(f.depth, intr, pose, H_CAM)
+    for iid in seen - {0, 4}:  # the mirror (4) ranges its reflection, checked below
+        inst = scene.instances[iid]
+        p = pts[f.instance_ids == iid]
+        assert (p >= inst.bbox_min - 0.01).all() and (p <= inst.bbox_max + 0.01).all(), inst.category
+    # a structure pixel is not inside any object
+    struct = pts[f.instance_ids == 0]
+    table = scene.instances[2]
+    inside = ((struct > table.bbox_min + 0.02) & (struct < table.bbox_max - 0.02)).all(axis=1)
+    assert not inside.any()
+
+
+def test_mirror_keeps_its_id_and_ranges_the_reflection(scene, renderer, intr):
+    mirror = scene.instances[4]  # on the -x wall, 1.1..2.0 m high
+    cy = float(mirror.center[1])
+    pose = (0.0, cy, math.pi)
+    f = renderer.render(pose, H_CAM, elevation=math.radians(15))
+    m = f.instance_ids == 4
+    assert m.sum() > 50
+    # the surface is ~2 m away along the axis; a sensor sees the room behind it, farther than the glass
+    assert np.median(f.depth[m]) > 2.5
+
+
+def test_frames_are_textured_and_shaded_not_flat(renderer, intr):
+    f = renderer.render((0.0, 0.0, 0.0), H_CAM)
+    wall = f.rgb[intr.height // 2 - 10:intr.height // 2 + 10].reshape(-1, 3).astype(float)
+    assert wall.std(axis=0).max() > 4.0
+    f2 = renderer.render((0.0, 0.0, math.pi / 2), H_CAM)  # another wall orientation, other shade
+    assert abs(f.rgb[60].astype(float).mean() - f2.rgb[60].astype(float).mean()) > 3.0
+
+
+def test_same_pose_same_frame_and_other_pose_other_frame(scene, intr):
+    a = Renderer(scene, intr).render((0.5, -0.2, 2.0), H_CAM)
+    b = Renderer(scene, intr).render((0.5, -0.2, 2.0), H_CAM)
+    c = Renderer(scene, intr).render((0.5, -0.2, 2.1), H_CAM)
+    for x, y in ((a.rgb, b.rgb), (a.depth, b.depth), (a.instance_ids, b.instance_ids)):
+        np.testing.assert_array_equal(x, y)
+    assert (a.depth != c.depth).any()
+
+
+def test_agents_are_visible_and_occluded_by_walls(renderer, intr):
+    mid_r, mid_c = intr.height // 2, intr.width // 2
+    f = renderer.render((0.0, 0.0, 0.0), H_CAM, other_agents=[OtherAgent(1.0, 0.0, 0.17, 1.41, agent_id=3)])
+    centre = f.instance_ids[mid_r - 5:mid_r + 5, mid_c - 2:mid_c + 2]
+    assert (centre == agent_instance_id(3)).all()
+    assert agent_id_from_instance(agent_instance_id(3)) == 3
+    np.testing.assert_allclose(f.depth[mid_r, mid_c], 1.0 - 0.17, atol=0.01)
+    # the top of the 1.41 m body is below the top of the image; the wall shows above it
+    col = f.instance_ids[:, mid_c]
+    assert col[0] == 0 and (col == -4).sum() < intr.height
+    # behind the wall it cannot be seen
+    hidden = renderer.render((0.0, 0.0, 0.0), H_CAM, other_agents=[(3.0, 0.0, 0.17, 1.41, 3)])
+    assert not (hidden.instance_ids < 0).any()
+    assert (hidden.depth == renderer.render((0.0, 0.0, 0.0), H_CAM).depth).all()
+
+
+def test_agent_seen_from_above_shows_its_top(renderer, intr):
+    # a drone-height camera pitched down sees the cap of the cylinder
+    f = renderer.render((0.0, 0.0, 0.0), 2.2, elevation=math.radians(-45), other_agents=[(0.8, 0.0, 0.2, 1.41)])
+    assert (f.instance_ids == agent_instance_id(0)).sum() > 20
+
+
+def test_camera_rotation_matches_geometry_axes():
+    r = camera_rotation(0.0)
+    np.testing.assert_allclose(r @ [0, 0, 1], [1, 0, 0], atol=1e-12)  # optical z -> forward
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, -1, 0], atol=1e-12)  # right -> -left
+    np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, -1], atol=1e-12)  # down -> -up
+    np.testing.assert_allclose(camera_rotation(math.pi / 2) @ [0, 0, 1], [0, 1, 0], atol=1e-12)
+
+
+def test_resolution_is_configurable_and_dual_focal_equals_resize(scene):
+    cam = CameraConfig()
+    full = CameraIntrinsics.from_sensor(cam.sensor_width, cam.sensor_height, cam.sensor_width, cam.sensor_height,
+                                        cam.hfov_deg)
+    small = CameraIntrinsics.from_config(cam)
+    assert full.scaled(small.width, small.height) == pytest.approx(small)
+    big = Renderer(scene, full).render((0.0, 0.0, 0.3), H_CAM)
+    assert big.rgb.shape == (640, 360, 3)
+    small_f = Renderer(scene, small).render((0.0, 0.0, 0.3), H_CAM)
+    # the processed frame sees the same wall row at the same depth as the sensor frame
+    np.testing.assert_allclose(np.median(small_f.depth[60]), np.median(big.depth[320]), rtol=0.02)
+
+
+def test_bad_input_is_rejected(scene, intr, renderer):
+    with pytest.raises(ValueError):
+        renderer.render((float("nan"), 0.0, 0.0), H_CAM)
+    with pytest.raises(ValueError):
+        renderer.render((0.0, 0.0, 0.0), H_CAM, other_agents=[(1.0, 0.0)])
+
+    class Broken:
+        mesh = scene.mesh
+        face_instance = scene.face_instance[:-1]
+        face_color = scene.face_color
+
+    with pytest.raises(ValueError):
+        Renderer(Broken(), intr)
