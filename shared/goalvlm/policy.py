@@ -504,39 +504,56 @@ class Team:
 
     def _allocate(self, needing: list[NavigationAgent]) -> None:
         proposals = [a.propose(self.fused) for a in needing]
-        # the team's candidate set: every proposed frontier, de-duplicated by waypoint proximity
-        union: list[Frontier] = []
-        for p in proposals:
-            for f in p.frontiers:
-                if not any(_close(f, g, 10) for g in union):
-                    union.append(f)
-        # frontiers already held by agents that are not replanning are taken, with their neighbours
         held = [a._target for a in self.agents if a not in needing and a._target is not None]
-        radius = needing[0].cfg.coordination.neighbour_radius_m / needing[0].res
-        free = [f for f in union if not any(_close(f, h, radius) for h in held)] or union
-        if not free:
-            for a in needing:
-                a.assign(None)
-            return
-        util = np.full((len(needing), len(free)), -1.0)
-        for i, p in enumerate(proposals):
-            for f, u in zip(p.frontiers, p.utilities, strict=True):
-                for j, g in enumerate(free):
-                    if _close(f, g, 10):
-                        util[i, j] = max(util[i, j], float(u))
-        cells = np.array([f.waypoint for f in free], dtype=np.float64)
-        method = self.allocation if len(needing) > 1 else "none"
-        picks = allocate(method, util, cells, radius)
-        for agent, j, row in zip(needing, picks, util, strict=True):
-            if j is None or j < 0 or row[j] < 0:
-                own = proposals[needing.index(agent)]
-                if own.frontiers:
-                    k = int(np.argmax(own.utilities))
-                    agent.assign(own.frontiers[k], float(own.utilities[k]))
-                else:
-                    agent.assign(None)
+        cfg = needing[0].cfg
+        picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
+        for agent, (frontier, utility) in zip(needing, picks, strict=True):
+            agent.assign(frontier, utility)
+
+
+def allocate_team(
+    proposals: list[Proposal],
+    held: list[Frontier],
+    allocation: str = "greedy",
+    neighbour_radius_cells: float = 30.0,
+    same_frontier_cells: float = 10.0,
+) -> list[tuple[Frontier | None, float]]:
+    """Frontier allocation for the agents that asked for one (in agent order), given the frontiers other
+    agents already hold. Shared by the in-process ``Team`` and the fusion broker.
+
+    The candidate set is the union of the proposals, de-duplicated by waypoint proximity; frontiers near a
+    held one are taken. Utilities of an agent for candidates it did not propose are -1 (usable only as a
+    spare). ``allocation`` is ``greedy`` (the paper's sequential greedy), ``optimal`` (Hungarian) or
+    ``none`` (each agent takes its own best). An agent left without a pick takes its own best proposal.
+    """
+    union: list[Frontier] = []
+    for p in proposals:
+        for f in p.frontiers:
+            if not any(_close(f, g, same_frontier_cells) for g in union):
+                union.append(f)
+    free = [f for f in union if not any(_close(f, h, neighbour_radius_cells) for h in held)] or union
+    if not free:
+        return [(None, 0.0) for _ in proposals]
+    util = np.full((len(proposals), len(free)), -1.0)
+    for i, p in enumerate(proposals):
+        for f, u in zip(p.frontiers, p.utilities, strict=True):
+            for j, g in enumerate(free):
+                if _close(f, g, same_frontier_cells):
+                    util[i, j] = max(util[i, j], float(u))
+    cells = np.array([f.waypoint for f in free], dtype=np.float64)
+    method = allocation if len(proposals) > 1 else "none"
+    picks = allocate(method, util, cells, neighbour_radius_cells)
+    out: list[tuple[Frontier | None, float]] = []
+    for p, j, row in zip(proposals, picks, util, strict=True):
+        if j is None or j < 0 or row[j] < 0:
+            if p.frontiers:
+                k = int(np.argmax(p.utilities))
+                out.append((p.frontiers[k], float(p.utilities[k])))
             else:
-                agent.assign(free[j], float(row[j]))
+                out.append((None, 0.0))
+        else:
+            out.append((free[j], float(row[j])))
+    return out
 
 
 def _close(a: Frontier, b: Frontier, radius_cells: float) -> bool:

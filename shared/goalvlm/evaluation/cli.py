@@ -87,7 +87,7 @@ def _run_one(job: tuple[int, dict[str, Any], str, bool]) -> dict[str, Any]:
     index, options, out, draw = job
     from goalvlm.evaluation.runner import run_episode_job
 
-    record = run_episode_job(index, options, draw_trajectory=draw)
+    record = run_episode_job(index, options, draw_trajectory=draw, out=out)
     RunStore(out).write_episode(record["episode_id"], record)
     return record
 

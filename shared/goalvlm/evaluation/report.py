@@ -86,7 +86,7 @@ def write_reports(
         wanted = set(indices)
         records = [r for r in records if r.get("index") in wanted]
     records.sort(key=lambda r: r.get("index", 0))
-    episodes = [EpisodeResult.from_dict(r) for r in records]
+    episodes = [EpisodeResult.from_dict(_restore_infinities(r)) for r in records]
     agg = aggregate(episodes)
     metrics = {
         "SR": agg["SR"], "SPL": agg["SPL"], "DTG": agg["DTG"], "subtasks": agg["num_subtasks"],
@@ -131,6 +131,15 @@ def write_reports(
                 f"SR by subtask position ({method_label(options)})")
     atomic_write_text(store.root / "report.md", render_markdown(summary, records))
     return summary
+
+
+def _restore_infinities(record: dict[str, Any]) -> dict[str, Any]:
+    """Episode files are strict JSON (unreachable distances stored as null); metrics want inf back."""
+    out = dict(record)
+    out["subtasks"] = [
+        {**s, **{k: math.inf for k in ("dtg", "geodesic_start") if s.get(k) is None}} for s in record["subtasks"]
+    ]
+    return out
 
 
 def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> str:

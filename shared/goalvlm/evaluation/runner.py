@@ -1,0 +1,204 @@
+"""One GOAT-style episode on the in-process fast path: the simulator, the detector and reasoner backends
+called directly, the same ``NavigationAgent``/``Team`` code the distributed agents run.
+
+Rules (``goalvlm.metrics`` has the definitions): a subtask ends when any agent issues STOP (success is
+judged at that agent) or when the per-subtask step budget runs out; the next subtask starts where the
+team stands. Maps and the team's object memory persist across the subtasks of an episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from goalvlm.actions import Action
+from goalvlm.config import GoalVLMConfig
+from goalvlm.geometry import MapFrame
+from goalvlm.metrics import BUDGET_EXHAUSTED, STOP_CALLED, EpisodeResult, score_subtask
+from goalvlm.policy import AgentObservation, NavigationAgent, Team
+
+
+def episode_id_for(options: dict[str, Any], index: int) -> str:
+    seed = options.get("seed")
+    return f"{options['split']}-{index:04d}" if seed is None else f"{options['split']}-s{seed}-{index:04d}"
+
+
+def config_for(options: dict[str, Any]) -> GoalVLMConfig:
+    cfg = GoalVLMConfig.load(options.get("config"))
+    cfg.policy.name = options.get("policy", cfg.policy.name)
+    cfg.policy.use_reasoning = bool(options.get("reasoning", True))
+    cfg.policy.use_memory = bool(options.get("memory", True))
+    cfg.coordination.allocation = options.get("allocation", cfg.coordination.allocation)
+    cfg.detector.backend = options.get("detector", cfg.detector.backend)
+    cfg.reasoner.backend = options.get("reasoner", cfg.reasoner.backend)
+    if options.get("step_budget"):
+        cfg.policy.step_budget = int(options["step_budget"])
+    cfg.sim.num_agents = int(options.get("agents", cfg.sim.num_agents))
+    return cfg
+
+
+@dataclass
+class EpisodeTrace:
+    """What a picture of the episode needs."""
+
+    trajectories: list[list[tuple[float, float]]] = field(default_factory=list)  # per agent, whole episode
+    stops: list[dict[str, Any]] = field(default_factory=list)  # x, y, subtask, success
+    fused: np.ndarray | None = None
+    frame: MapFrame | None = None
+    navigable: np.ndarray | None = None  # the simulator's navigable grid (ground truth, for the picture)
+    nav_frame: MapFrame | None = None
+    targets: list[dict[str, Any]] = field(default_factory=list)  # per subtask: goal text + target boxes
+
+
+def _agent_observation(o) -> AgentObservation:
+    return AgentObservation(rgb=o.rgb, depth=o.depth, pose=o.pose, intrinsics=o.intrinsics, step=o.step,
+                            ground_truth=o.ground_truth, camera_height_m=o.camera_height_m)
+
+
+def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
+    from goalvlm.backends import make_detector, make_reasoner
+    from goalvlm.memory import ObjectMemory
+    from goalvlm.text import get_text_encoder
+
+    detector = make_detector(cfg.detector)
+    if hasattr(detector, "seed"):
+        detector.seed = int(seed)  # the sim detector's noise is a pure function of (seed, frame, prompt)
+    reasoner = make_reasoner(cfg.reasoner) if cfg.policy.name == "goalvlm" and cfg.policy.use_reasoning else None
+    memory = ObjectMemory(get_text_encoder(), match_threshold=cfg.policy.memory_match_threshold)
+    frame = MapFrame.from_config(cfg.mapping)
+    agents = [NavigationAgent(cfg, i, detector=detector, reasoner=reasoner, memory=memory, frame=frame, seed=seed)
+              for i in range(num_agents)]
+    return Team(agents, allocation=cfg.coordination.allocation)
+
+
+def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
+                trace: EpisodeTrace | None = None) -> tuple[EpisodeResult, dict[str, Any]]:
+    """Run every subtask of ``episode`` (a ``goalvlm.sim.episodes.Episode``); returns the scored result
+    and run statistics."""
+    from goalvlm.sim.world import World
+
+    scene = episode.build_scene()
+    num_agents = len(episode.start_poses)
+    world = World(scene, cfg, num_agents=num_agents, seed=episode.seed, start_poses=episode.start_poses)
+    team = build_team(cfg, num_agents, episode.seed)
+    budget = cfg.policy.step_budget
+    episode_id = episode_id or episode.episode_id
+    if trace is not None:
+        trace.trajectories = [[(p[0], p[1])] for p in world.poses]
+        trace.frame = team.agents[0].frame
+        trace.navigable = world.nav.navigable
+        trace.nav_frame = world.nav.frame
+        for task in episode.tasks:
+            boxes = []
+            for iid in task.instance_ids:
+                inst = scene.instances.get(iid)
+                if inst is not None:
+                    boxes.append([float(inst.bbox_min[0]), float(inst.bbox_min[1]),
+                                  float(inst.bbox_max[0]), float(inst.bbox_max[1])])
+            trace.targets.append({"goal": task.goal_text, "boxes": boxes})
+    subtasks = []
+    agent_steps = 0
+    for position, task in enumerate(episode.tasks):
+        goal_text = task.goal_text
+        team.start_subtask(goal_text)
+        targets = list(task.instance_ids)
+        geodesic_start = min(world.geodesic_to_goal(i, targets) for i in range(num_agents))
+        positions = [[(p[0], p[1]) for p in world.poses]]
+        stopper: int | None = None
+        for _ in range(budget):
+            observations = [_agent_observation(world.observe(i)) for i in range(num_agents)]
+            actions = team.step(observations)
+            agent_steps += num_agents
+            if Action.STOP in actions:
+                stopper = actions.index(Action.STOP)
+                break
+            world.step(dict(enumerate(actions)))
+            positions.append([(p[0], p[1]) for p in world.poses])
+            if trace is not None:
+                for i, p in enumerate(world.poses):
+                    trace.trajectories[i].append((p[0], p[1]))
+        success = False
+        matched = None
+        if stopper is not None:
+            d = world.distance_to_instances(stopper, targets)
+            success = bool(d <= cfg.goal.success_radius_m)
+            if success:
+                matched = _nearest_instance(world, stopper, targets)
+            if trace is not None:
+                x, y, _ = world.pose(stopper)
+                trace.stops.append({"x": x, "y": y, "subtask": position, "success": success})
+        per_agent_dtg = [world.geodesic_to_goal(i, targets) for i in range(num_agents)]
+        states = [a.state for a in team.agents]
+        subtasks.append(score_subtask(
+            episode_id=episode_id, position=position, category=task.category, kind=task.kind, success=success,
+            geodesic_start=geodesic_start, positions=np.asarray(positions), per_agent_dtg=per_agent_dtg,
+            stop_reason=STOP_CALLED if stopper is not None else BUDGET_EXHAUSTED, goal_text=goal_text,
+            matched_instance=matched, step_budget=budget,
+            extra={
+                "stop_agent": stopper,
+                "stop_why": states[stopper].why if stopper is not None else "",
+                "goal_source": states[stopper].goal_source if stopper is not None else None,
+                "degraded": sorted({k for s in states for k in s.degraded}),
+            },
+        ))
+    if trace is not None:
+        trace.fused = team.fused
+    stats = {
+        "agent_steps": agent_steps,
+        "memory_hits": sum(a.state.memory_hits for a in team.agents),
+        "memory_rejections": sum(a.state.memory_rejections for a in team.agents),
+        "replans": sum(a.state.replans for a in team.agents),
+    }
+    result = EpisodeResult(episode_id=episode_id, subtasks=subtasks, scene=str(episode.scene_ref),
+                           num_agents=num_agents, seed=episode.seed)
+    return result, stats
+
+
+def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
+    best, best_d = None, math.inf
+    for t in targets:
+        d = world.distance_to_instances(agent_id, [t])
+        if d < best_d:
+            best, best_d = t, d
+    return best
+
+
+def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool = False,
+                    out: str | None = None) -> dict[str, Any]:
+    """The worker entry of ``goalvlm eval``: generate episode ``index`` of the split, run it, return its record."""
+    from goalvlm.sim.episodes import generate_episode
+
+    cfg = config_for(options)
+    episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"))
+    episode_id = episode_id_for(options, index)
+    trace = EpisodeTrace() if draw_trajectory else None
+    t0 = time.perf_counter()
+    result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace)
+    wall = time.perf_counter() - t0
+    record = result.to_dict()
+    record.update({"index": index, "wall_s": wall, **stats})
+    if trace is not None and out is not None:
+        from goalvlm.evaluation.pictures import draw_episode
+
+        rel = Path("trajectories") / f"{episode_id}.png"
+        draw_episode(Path(out) / rel, episode, trace, result)
+        record["trajectory_picture"] = str(rel)
+    return _json_safe(record)
+
+
+def _json_safe(obj: Any) -> Any:
+    """Strict JSON: infinities (unreachable distances) become null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    return obj
