@@ -28,21 +28,27 @@ def _repo_root() -> Path:
     return Path(__file__).resolve().parents[2]
 
 
-def load_service_module(name: str) -> ModuleType:
-    """The module of service ``name``. Raises ``KeyError`` for a name not in ``SERVICES``."""
-    if name not in SERVICES:
-        raise KeyError(f"unknown service {name!r}; known: {sorted(SERVICES)}")
-    module = SERVICES[name]
+def import_services_module(module: str) -> ModuleType:
+    """Import ``services.<...>``, adding the repository root to ``sys.path`` when needed."""
+    if module != "services" and not module.startswith("services."):
+        raise ValueError(f"{module!r} is not a module of the services package")
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        if exc.name not in ("services", module.rsplit(".", 1)[0], module):
-            raise
+        if exc.name is None or not module.startswith(exc.name):
+            raise  # a module the service itself imports is missing: report that one
         root = _repo_root()
         if not (root / "services" / "__init__.py").exists() or str(root) in sys.path:
             raise
         sys.path.insert(0, str(root))
         return importlib.import_module(module)
+
+
+def load_service_module(name: str) -> ModuleType:
+    """The module of service ``name``. Raises ``KeyError`` for a name not in ``SERVICES``."""
+    if name not in SERVICES:
+        raise KeyError(f"unknown service {name!r}; known: {sorted(SERVICES)}")
+    return import_services_module(SERVICES[name])
 
 
 def main(argv: list[str] | None = None) -> int:

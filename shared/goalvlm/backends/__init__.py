@@ -75,11 +75,13 @@ def _openai_reasoner(cfg: ReasonerConfig) -> Reasoner:
 
 
 def _transformers_reasoner(cfg: ReasonerConfig) -> Reasoner:
+    from goalvlm.backends.prompt_chain import load_templates
     from goalvlm.backends.qwen_vl import QwenVLReasoner
 
     if not cfg.checkpoint:
         raise ValueError("the transformers reasoner needs reasoner.checkpoint: a local Qwen2.5-VL checkpoint folder")
-    return QwenVLReasoner(checkpoint_dir=cfg.checkpoint, device=_device(cfg.device))
+    return QwenVLReasoner(checkpoint_dir=cfg.checkpoint, device=_device(cfg.device), mode=cfg.chain_mode,
+                          templates=load_templates(cfg.prompt_version))
 
 
 def _http_reasoner(cfg: ReasonerConfig) -> Reasoner:
