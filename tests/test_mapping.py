@@ -262,3 +262,17 @@ def test_agent_near_or_outside_the_map_edge(cfg, intr):
     r0, r1, c0, c1 = smap.update(depth, (half - 3.0, 0.0, 0.0), intr)  # the cone runs off the map
     assert c1 == cfg.mapping.map_size_cells and smap.explored_mask().any()
     assert smap.update(depth, (half + 20.0, 0.0, 0.0), intr) == (0, 0, 0, 0)
+
+
+def test_interim_demo_writes_maps_and_confirms_the_goal(tmp_path):
+    from goalvlm.demo import main
+
+    assert main(["--out", str(tmp_path)]) == 0
+    import json
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for name in ("obstacle", "explored", "value_map", "map"):
+        img = cv2.imread(str(tmp_path / f"{name}.png"))
+        assert img is not None and img.shape[0] > 100 and img.std() > 0
+    assert summary["goal_confirmed"] and summary["goal_error_m"] < 0.5
+    assert summary["explored_m2"] > 20
