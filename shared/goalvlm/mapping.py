@@ -112,6 +112,7 @@ class SemanticMap:
         ``semantic`` is either ``(H, W)`` integer class labels (negative = none) or ``(H, W, S)`` per-pixel class
         weights in ``[0, 1]``. ``camera_height_m`` / ``elevation_rad`` override the configured camera height and
         pitch for this frame (drones change altitude); the obstacle band top follows the camera height.
+        The agent's own footprint is not marked here: call ``mark_visited`` once per step.
         """
         depth = check_depth(depth, intr)
         x, y, theta = check_pose(pose)
