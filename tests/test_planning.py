@@ -414,3 +414,24 @@ def test_bad_input_is_rejected_clearly():
         planner.plan(np.zeros((20, 20), bool), None, (-1, 1), (2, 2))
     with pytest.raises(ValueError):
         Planner(CFG, (0, 5))
+
+
+def test_windowed_plans_are_never_much_worse_than_full_map_plans():
+    rng = np.random.default_rng(11)
+    compared = 0
+    for _ in range(8):
+        obstacle = random_world(rng, size=300)
+        windowed, full = Planner(CFG, obstacle.shape), Planner(CFG, obstacle.shape, windowed=False)
+        free_cells = np.argwhere(full.traversable(obstacle, None))
+        for _ in range(5):
+            agent = tuple(free_cells[rng.integers(len(free_cells))])
+            goal = tuple(free_cells[rng.integers(len(free_cells))])
+            a = windowed.plan(obstacle, None, agent, goal)
+            b = full.plan(obstacle, None, agent, goal)
+            assert a.reachable == b.reachable
+            if b.reachable:
+                compared += 1
+                straight = math.dist(agent, goal) * RES
+                # either no worse than the detour bound, or the full map was consulted and gave the same
+                assert a.distance_m <= max(b.distance_m * 1.0001, windowed.detour_ratio * straight + 10 * RES)
+    assert compared > 20

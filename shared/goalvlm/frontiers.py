@@ -86,7 +86,8 @@ def extract_frontiers(
 
     ``traversable`` is the planner's map (``planning.traversable_map``); without it every non-obstacle
     cell counts as traversable. ``distance_field`` is the geodesic distance in cells *from the agent*
-    over that map (``planning.geodesic_distance(traversable, agent_mask)``); it is computed when not given.
+    over that map (``planning.geodesic_distance(traversable, agent_mask)``); it is computed when not given,
+    over the bounding box of the explored cells plus ``waypoint_radius_cells``.
     """
     obstacle = _check_grid("obstacle", obstacle)
     explored = _check_grid("explored", explored, obstacle.shape)
@@ -112,7 +113,15 @@ def extract_frontiers(
         source[agent] = True
         trav = traversable.copy()
         trav[agent] = True
-        distance_field = geodesic_distance(trav, source)
+        # every waypoint is an explored cell: march only over the explored bounding box (plus a margin for
+        # paths that skirt it through unknown space), usually far less than the whole map
+        rows, cols = np.nonzero(explored)
+        m = waypoint_radius_cells
+        window = (
+            min(int(rows.min()), agent[0]) - m, max(int(rows.max()), agent[0]) + m + 1,
+            min(int(cols.min()), agent[1]) - m, max(int(cols.max()), agent[1]) + m + 1,
+        )
+        distance_field = geodesic_distance(trav, source, window=window)
     elif distance_field.shape != obstacle.shape:
         raise ValueError(f"distance_field has shape {distance_field.shape}, expected {obstacle.shape}")
 

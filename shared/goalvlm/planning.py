@@ -198,11 +198,17 @@ class Planner:
         self.windowed = windowed
         # windows larger than this share of the map are marched as the full map (no gain, more fallbacks)
         self.max_window_fraction = 0.6
+        self.window_margin_per_cell = 0.25
+        # a windowed path this much longer than the straight line may be a detour around a door outside the
+        # window: compare with the full map once (the result is cached like any other field)
+        self.detour_ratio = 1.6
         self._cache: _FieldCache | None = None
+        self._detour_confirmed: bytes | None = None  # the goal whose windowed detour a full march confirmed
         self.fmm_calls = 0
 
     def reset(self) -> None:
         self._cache = None
+        self._detour_confirmed = None
 
     def goal_mask(self, goal: np.ndarray | tuple[int, int]) -> np.ndarray:
         if isinstance(goal, np.ndarray) and goal.ndim == 2:
@@ -225,7 +231,10 @@ class Planner:
         if not self.windowed:
             return (0, h, 0, w)
         rows, cols = np.nonzero(goal)
-        m = self.planning.plan_window_margin_cells
+        # a long thin box misses doors beside the straight line: widen the margin with the span
+        span = math.hypot(max(abs(int(rows.max()) - agent[0]), abs(int(rows.min()) - agent[0])),
+                          max(abs(int(cols.max()) - agent[1]), abs(int(cols.min()) - agent[1])))
+        m = max(self.planning.plan_window_margin_cells, int(span * self.window_margin_per_cell))
         r0 = max(min(agent[0], int(rows.min())) - m, 0)
         r1 = min(max(agent[0], int(rows.max())) + m + 1, h)
         c0 = max(min(agent[1], int(cols.min())) - m, 0)
@@ -276,10 +285,21 @@ class Planner:
         if cache is None:
             window = self._window_for(agent, goal_mask)
             cache = self._march_window(traversable, goal_mask, window)
-            local = (agent[0] - window[0], agent[1] - window[2])
-            if not np.isfinite(cache.distance[local]) and window != (0, self.shape[0], 0, self.shape[1]):
-                # unreachable inside the window does not mean unreachable: try the whole map
-                cache = self._march_window(traversable, goal_mask, (0, self.shape[0], 0, self.shape[1]))
+            full = (0, self.shape[0], 0, self.shape[1])
+            if window != full:
+                d = float(cache.distance[agent[0] - window[0], agent[1] - window[2]])
+                if not math.isfinite(d):
+                    # unreachable inside the window need not be unreachable: use the whole map
+                    cache = self._march_window(traversable, goal_mask, full)
+                elif d > self.detour_ratio * self._straight_line(agent, goal_mask) + 10:
+                    goal_key = np.flatnonzero(goal_mask).tobytes()
+                    if goal_key != self._detour_confirmed:
+                        # a long way round inside the window may be a detour the whole map avoids
+                        whole = self._march_window(traversable, goal_mask, full)
+                        if whole.distance[agent] < d - 1.0:
+                            cache = whole
+                        else:
+                            self._detour_confirmed = goal_key  # the window's way is the way: skip this check
             self._cache = cache
 
         r0, r1, c0, c1 = cache.window
@@ -325,6 +345,11 @@ class Planner:
             windowed=cache.window != (0, self.shape[0], 0, self.shape[1]),
             reused=reused,
         )
+
+    @staticmethod
+    def _straight_line(agent: tuple[int, int], goal: np.ndarray) -> float:
+        rows, cols = np.nonzero(goal)
+        return float(np.sqrt(((rows - agent[0]) ** 2 + (cols - agent[1]) ** 2).min()))
 
     def _escape_cell(self, cache: _FieldCache, local: tuple[int, int]) -> tuple[tuple[int, int], float] | None:
         radius = 2 * agent_radius_cells(self.planning.agent_radius_m, self.resolution_m)
