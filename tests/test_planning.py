@@ -414,6 +414,21 @@ def test_bad_input_is_rejected_clearly():
         planner.plan(np.zeros((20, 20), bool), None, (-1, 1), (2, 2))
     with pytest.raises(ValueError):
         Planner(CFG, (0, 5))
+    with pytest.raises(TypeError, match="bool"):
+        planner.plan(np.full((20, 20), 0.2, np.float32), None, (1, 1), (2, 2))
+    assert planner.plan(np.zeros((20, 20), np.uint8), None, (1, 1), (2, 2)).reachable
+
+
+def test_object_goal_in_obstacles_is_reached_with_a_goal_radius():
+    obstacle = np.zeros((80, 80), bool)
+    obstacle[38:43, 60:66] = True  # a sofa: the object goal's own cells are obstacles
+    planner = Planner(CFG, obstacle.shape)
+    assert not planner.plan(obstacle, None, (40, 10), obstacle).reachable
+    stop_cells = int(CFG.planning.stop_radius_m / RES)
+    res = planner.plan(obstacle, None, (40, 10), obstacle, goal_radius_cells=stop_cells)
+    assert res.reachable
+    # the remaining path ends on the stop radius: about the gap to the sofa minus the radius
+    assert res.distance_m == pytest.approx((60 - 10 - stop_cells) * RES, abs=3 * RES)
 
 
 def test_windowed_plans_are_never_much_worse_than_full_map_plans():

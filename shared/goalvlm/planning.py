@@ -38,7 +38,12 @@ def _check_grid(name: str, grid: np.ndarray, shape: tuple[int, int] | None = Non
         raise ValueError(f"{name} must be a 2-D (H, W) grid, got shape {grid.shape}")
     if shape is not None and grid.shape != tuple(shape):
         raise ValueError(f"{name} has shape {grid.shape}, expected {tuple(shape)}")
-    return grid.astype(bool, copy=False)
+    if grid.dtype != bool:
+        if not np.issubdtype(grid.dtype, np.integer):
+            # a float map (e.g. a SemanticMap channel) must be thresholded by the caller, not guessed here
+            raise TypeError(f"{name} must be a bool (or 0/1 integer) grid, got dtype {grid.dtype}")
+        grid = grid != 0
+    return grid
 
 
 def _check_cell(name: str, cell: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int]:
@@ -210,7 +215,9 @@ class Planner:
         self._cache = None
         self._detour_confirmed = None
 
-    def goal_mask(self, goal: np.ndarray | tuple[int, int]) -> np.ndarray:
+    def goal_mask(self, goal: np.ndarray | tuple[int, int], goal_radius_cells: int = 0) -> np.ndarray:
+        """The goal as a bool mask, grown by ``goal_radius_cells`` (an object goal sits in obstacle cells:
+        grow it into free space so some goal cell is traversable)."""
         if isinstance(goal, np.ndarray) and goal.ndim == 2:
             mask = _check_grid("goal mask", goal, self.shape)
         else:
@@ -219,6 +226,8 @@ class Planner:
             mask[r, c] = True
         if not mask.any():
             raise ValueError("goal mask is empty")
+        if goal_radius_cells > 0:
+            mask = cv2.dilate(mask.view(np.uint8), disk_kernel(goal_radius_cells)) > 0
         return mask
 
     def traversable(
@@ -269,14 +278,17 @@ class Planner:
         agent_cell: tuple[int, int],
         goal: np.ndarray | tuple[int, int],
         collision: np.ndarray | None = None,
+        goal_radius_cells: int = 0,
     ) -> PlanResult:
         """Plan from ``agent_cell`` to ``goal`` (a cell or a bool mask of goal cells).
 
         ``collision`` is the controller's map of cells found blocked by bumping into them.
+        ``goal_radius_cells`` grows the goal first: every cell that close to it counts as arrived, which is
+        how an object in obstacle cells becomes a reachable goal (use the stop radius).
         """
         obstacle = _check_grid("obstacle", obstacle, self.shape)
         agent = _check_cell("agent cell", agent_cell, self.shape)
-        goal_mask = self.goal_mask(goal)
+        goal_mask = self.goal_mask(goal, goal_radius_cells)
         traversable = self.traversable(obstacle, visited, collision)
         traversable[agent] = True  # the agent stands here, whatever the map says
 
