@@ -165,6 +165,13 @@ def test_windowed_matches_full_and_falls_back_when_window_blocks():
     assert a.reachable and not a.windowed
     assert a.distance_m == pytest.approx(b.distance_m, rel=1e-6)
     assert a.distance_m > 2 * 130 * RES
+    # the next step (the map changed a little) marches once, in a window that holds the whole route
+    obstacle[5, 5] = True
+    calls = planner_w.fmm_calls
+    a = planner_w.plan(obstacle, None, a.path[3], (120, 150))
+    b = planner_f.plan(obstacle, None, a.path[0], (120, 150))
+    assert a.windowed and not a.reused and planner_w.fmm_calls == calls + 1
+    assert a.distance_m == pytest.approx(b.distance_m, rel=0.01)
 
 
 def test_field_reused_until_something_relevant_changes():

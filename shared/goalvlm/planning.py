@@ -209,11 +209,13 @@ class Planner:
         self.detour_ratio = 1.6
         self._cache: _FieldCache | None = None
         self._detour_confirmed: bytes | None = None  # the goal whose windowed detour a full march confirmed
+        self._route_hint: tuple[bytes, Window] | None = None  # (goal, bounding box of its full-map route)
         self.fmm_calls = 0
 
     def reset(self) -> None:
         self._cache = None
         self._detour_confirmed = None
+        self._route_hint = None
 
     def goal_mask(self, goal: np.ndarray | tuple[int, int], goal_radius_cells: int = 0) -> np.ndarray:
         """The goal as a bool mask, grown by ``goal_radius_cells`` (an object goal sits in obstacle cells:
@@ -244,10 +246,13 @@ class Planner:
         span = math.hypot(max(abs(int(rows.max()) - agent[0]), abs(int(rows.min()) - agent[0])),
                           max(abs(int(cols.max()) - agent[1]), abs(int(cols.min()) - agent[1])))
         m = max(self.planning.plan_window_margin_cells, int(span * self.window_margin_per_cell))
-        r0 = max(min(agent[0], int(rows.min())) - m, 0)
-        r1 = min(max(agent[0], int(rows.max())) + m + 1, h)
-        c0 = max(min(agent[1], int(cols.min())) - m, 0)
-        c1 = min(max(agent[1], int(cols.max())) + m + 1, w)
+        lo_r, hi_r = min(agent[0], int(rows.min())), max(agent[0], int(rows.max())) + 1
+        lo_c, hi_c = min(agent[1], int(cols.min())), max(agent[1], int(cols.max())) + 1
+        if self._route_hint is not None and self._route_hint[0] == np.flatnonzero(goal).tobytes():
+            hr0, hr1, hc0, hc1 = self._route_hint[1]
+            lo_r, hi_r, lo_c, hi_c = min(lo_r, hr0), max(hi_r, hr1), min(lo_c, hc0), max(hi_c, hc1)
+        r0, r1 = max(lo_r - m, 0), min(hi_r + m, h)
+        c0, c1 = max(lo_c - m, 0), min(hi_c + m, w)
         if (r1 - r0) * (c1 - c0) > self.max_window_fraction * h * w:
             return (0, h, 0, w)
         return (r0, r1, c0, c1)
@@ -300,18 +305,24 @@ class Planner:
             full = (0, self.shape[0], 0, self.shape[1])
             if window != full:
                 d = float(cache.distance[agent[0] - window[0], agent[1] - window[2]])
+                goal_key = np.flatnonzero(goal_mask).tobytes()
                 if not math.isfinite(d):
                     # unreachable inside the window need not be unreachable: use the whole map
                     cache = self._march_window(traversable, goal_mask, full)
-                elif d > self.detour_ratio * self._straight_line(agent, goal_mask) + 10:
-                    goal_key = np.flatnonzero(goal_mask).tobytes()
-                    if goal_key != self._detour_confirmed:
-                        # a long way round inside the window may be a detour the whole map avoids
-                        whole = self._march_window(traversable, goal_mask, full)
-                        if whole.distance[agent] < d - 1.0:
-                            cache = whole
-                        else:
-                            self._detour_confirmed = goal_key  # the window's way is the way: skip this check
+                    self._remember_route(goal_key, cache, agent)
+                elif (
+                    d > self.detour_ratio * self._straight_line(agent, goal_mask) + 10
+                    and goal_key != self._detour_confirmed
+                    and not (self._route_hint is not None and self._route_hint[0] == goal_key)
+                ):
+                    # a long way round inside the window may be a detour the whole map avoids (not asked
+                    # again once confirmed, or when the window already holds a full-map route to this goal)
+                    whole = self._march_window(traversable, goal_mask, full)
+                    if whole.distance[agent] < d - 1.0:
+                        cache = whole
+                        self._remember_route(goal_key, cache, agent)
+                    else:
+                        self._detour_confirmed = goal_key
             self._cache = cache
 
         r0, r1, c0, c1 = cache.window
@@ -357,6 +368,15 @@ class Planner:
             windowed=cache.window != (0, self.shape[0], 0, self.shape[1]),
             reused=reused,
         )
+
+    def _remember_route(self, goal_key: bytes, cache: _FieldCache, agent: tuple[int, int]) -> None:
+        """After a full-map fallback, keep the bounding box of the whole route so the next windows for this
+        goal contain it (and stay windowed) instead of failing and falling back every step."""
+        if not math.isfinite(cache.distance[agent]):
+            return
+        route = np.asarray(descend(cache.distance, agent, max_cells=int(cache.distance[agent]) + 2))
+        lo, hi = route.min(axis=0), route.max(axis=0)
+        self._route_hint = (goal_key, (int(lo[0]), int(hi[0]) + 1, int(lo[1]), int(hi[1]) + 1))
 
     @staticmethod
     def _straight_line(agent: tuple[int, int], goal: np.ndarray) -> float:
