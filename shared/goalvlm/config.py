@@ -156,6 +156,44 @@ class BusConfig(_Section):
     listen: list[str] = Field(default_factory=list)
 
 
+class GatewayConfig(_Section):
+    """One drone's gateway (``services/gateway``): MAVLink link, RGB-D source and safety envelope.
+    Fence and heights are map-frame metres (the paper's lab: 10 x 5 m, altitude <= 2 m)."""
+
+    agent_id: int = 0
+    mavlink_url: str = "udpin:0.0.0.0:14550"  # pymavlink connection string; "none" = replay without a vehicle
+    mavlink_baud: int = 921600
+    source_system: int = 255
+    source_component: int = 190
+    heartbeat_hz: float = 1.0
+    stream_hz: float = 20.0  # LOCAL_POSITION_NED and ATTITUDE
+    link_timeout_s: float = 3.0
+    ned_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # NED of the map origin (on the floor)
+    map_x_yaw_deg: float = 0.0  # NED yaw of the map +x axis
+    fence_x: tuple[float, float] = (-5.0, 5.0)
+    fence_y: tuple[float, float] = (-2.5, 2.5)
+    max_altitude_m: float = 2.0
+    flight_height_m: float = 1.2
+    max_step_m: float = 0.5
+    max_speed_mps: float = 0.5
+    max_yaw_rate_deg_s: float = 45.0
+    command_timeout_s: float = 8.0
+    position_tolerance_m: float = 0.08
+    yaw_tolerance_deg: float = 4.0
+    watchdog_s: float = 5.0  # no command for this long while flying: hold
+    arming_enabled: bool = False  # the arming interlock; also opened by an explicit enable_arming command
+    auto_takeoff: bool = False  # with arming enabled: GUIDED, arm and take off at start
+    source: str = "recording"  # recording | realsense | none (no camera)
+    recording_path: str | None = None
+    recording_loop: bool = False
+    frame_hz: float = 5.0
+    pose_source: str = "vehicle"  # vehicle (autopilot pose at capture time) | recording
+    camera_offset_m: float = 0.0  # camera above the vehicle's reference point
+    camera_elevation_deg: float = 0.0
+    mocap_forward: str = "none"  # none | vision_position_estimate | odometry (recorded poses -> autopilot)
+    rgb_codec: str = "zlib"  # zlib | png | jpeg
+
+
 class GoalVLMConfig(BaseSettings):
     """The whole configuration. ``GoalVLMConfig.load(path)`` reads YAML then environment."""
 
@@ -173,6 +211,7 @@ class GoalVLMConfig(BaseSettings):
     reasoner: ReasonerConfig = Field(default_factory=ReasonerConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
     bus: BusConfig = Field(default_factory=BusConfig)
+    gateway: GatewayConfig = Field(default_factory=GatewayConfig)
 
     @classmethod
     def settings_customise_sources(

@@ -21,6 +21,7 @@ from types import ModuleType
 SERVICES: dict[str, str] = {
     "detector": "services.detector.app",
     "reasoner": "services.reasoner.app",
+    "gateway": "services.gateway.app",
 }
 
 

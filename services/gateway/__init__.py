@@ -1,0 +1,1 @@
+"""The drone gateway service: ``goalvlm serve gateway`` or ``python -m services.gateway``."""

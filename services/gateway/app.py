@@ -1,0 +1,438 @@
+"""The drone gateway (one per drone): bus <-> MAVLink autopilot + RGB-D source, inside a safety envelope.
+
+It publishes ``Observation`` (frames stamped with the pose at capture time), ``VehicleStatus``,
+``CommandResult`` and ``Event`` messages, and executes ``Command`` messages -- the same keys and types as
+the simulator, so an agent cannot tell the two apart. Whatever an agent sends, a target outside the fence,
+too long a step, or arming without the interlock is refused (and never sent to the autopilot).
+
+Threads: the MAVLink link runs its own receive and heartbeat threads; here a frame thread reads the camera
+and a control thread (``control_hz``) executes commands, runs the watchdogs and publishes the status.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+from goalvlm import bus
+from goalvlm.actions import Action
+from goalvlm.config import GoalVLMConfig
+from goalvlm.drone.control import PoseHistory, SetpointTracker, action_target
+from goalvlm.drone.frames import MapPose, NedFrame
+from goalvlm.drone.mavlink_link import LinkError, MavlinkLink, mav
+from goalvlm.drone.safety import ArmingInterlock, Geofence, SafetyEnvelope, Watchdog
+from goalvlm.drone.sources import RGBDSource, SourceUnavailable, open_source, resize_frame
+from goalvlm.messages import Command, CommandResult, Event, Intrinsics, Observation, VehicleStatus
+
+log = logging.getLogger("goalvlm.gateway")
+
+AIRBORNE_FRACTION = 0.5  # above this fraction of the flight height the vehicle counts as flying
+
+
+@dataclass
+class _Active:
+    command: Command
+    tracker: SetpointTracker
+    kind: str  # action | setpoint | takeoff | land
+
+
+class Gateway:
+    def __init__(self, cfg: GoalVLMConfig, node: bus.Node, link: MavlinkLink | None, source: RGBDSource | None,
+                 control_hz: float = 20.0, status_hz: float = 2.0):
+        g = cfg.gateway
+        self.cfg, self.g, self.node, self.link, self.source = cfg, g, node, link, source
+        self.agent_id = g.agent_id
+        self.mission = node.mission
+        self.control_hz, self.status_hz = control_hz, status_hz
+        self.frame = NedFrame(tuple(g.ned_origin), math.radians(g.map_x_yaw_deg))
+        self.envelope = SafetyEnvelope(
+            fence=Geofence(g.fence_x[0], g.fence_x[1], g.fence_y[0], g.fence_y[1], 0.0, g.max_altitude_m),
+            max_step_m=g.max_step_m, max_speed_mps=g.max_speed_mps,
+            max_yaw_rate_rad_s=math.radians(g.max_yaw_rate_deg_s))
+        self.interlock = ArmingInterlock(g.arming_enabled)
+        self.command_watchdog = Watchdog(g.watchdog_s)
+        self.history = PoseHistory()
+        self.frames_published = 0
+        self.frames_skipped = 0
+        self._active: _Active | None = None
+        self._holding = False
+        self._link_was_ok: bool | None = None
+        self._link_lost = False
+        self._streams_requested = False
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._seq = 0
+        self._commands = node.inbox(bus.key_cmd(self.mission, self.agent_id), Command, maxsize=16)
+        if link is not None:
+            link.on_message(self._on_mavlink)
+
+    # ------------------------------------------------------------------------------ lifetime
+
+    def start(self) -> Gateway:
+        self.node.declare_alive("gateway", self.agent_id)
+        self.command_watchdog.feed(time.monotonic())
+        if self.source is not None:
+            self._spawn(self._frame_loop, "gateway-frames")
+        self._spawn(self._control_loop, "gateway-control")
+        return self
+
+    def _spawn(self, fn, name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=3.0)
+
+    # ------------------------------------------------------------------------------ pose
+
+    def _on_mavlink(self, msg) -> None:
+        if msg.get_type() not in ("LOCAL_POSITION_NED", "ATTITUDE"):
+            return
+        tel = self.link.telemetry
+        if tel.ned is not None and tel.attitude is not None:
+            self.history.add(time.monotonic(), self.frame.pose_from_ned(*tel.ned, tel.attitude[2]))
+
+    def current_pose(self) -> MapPose | None:
+        latest = self.history.latest()
+        if latest is None or time.monotonic() - latest[0] > self.g.link_timeout_s:
+            return None
+        return latest[1]
+
+    # ------------------------------------------------------------------------------ frames
+
+    def _frame_loop(self) -> None:
+        period = 1.0 / self.g.frame_hz if self.g.frame_hz > 0 else 0.0
+        ended = False
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                frame = self.source.read(timeout_s=0.5)
+            except SourceUnavailable as exc:
+                self._event("fault", {"fault": "camera", "detail": str(exc)})
+                self._stop.wait(1.0)
+                continue
+            captured_mono, captured_wall = time.monotonic(), time.time()
+            if frame is None:
+                if not ended and getattr(self.source, "count", None) is not None:
+                    ended = True
+                    self._event("info", {"info": "recording ended", "frames": self.frames_published})
+                self._stop.wait(0.1)
+                continue
+            self._publish_frame(frame, captured_mono, captured_wall)
+            if period:
+                self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    def _publish_frame(self, frame, captured_mono: float, captured_wall: float) -> None:
+        cam = self.cfg.camera
+        frame = resize_frame(frame, cam.processed_width, cam.processed_height)
+        if self.g.pose_source == "recording":
+            pose, elevation = frame.pose, frame.elevation_rad
+            height = None if pose is None else pose.z
+        else:
+            pose = self.history.at(captured_mono)
+            elevation = math.radians(self.g.camera_elevation_deg)
+            height = None if pose is None else pose.z + self.g.camera_offset_m
+        if self.g.mocap_forward != "none" and self.link is not None and frame.pose is not None:
+            self._forward_mocap(frame.pose)
+        if pose is None or height is None:
+            self.frames_skipped += 1  # no pose at capture time: an unstamped frame would corrupt the map
+            return
+        obs = Observation(agent_id=self.agent_id, seq=self._seq, timestamp=captured_wall, rgb=frame.rgb,
+                          depth=frame.depth, pose=pose.pose2d, intrinsics=Intrinsics.from_camera(frame.intrinsics),
+                          camera_height_m=height, elevation_rad=elevation, rgb_codec=self.g.rgb_codec)
+        self.node.publish(bus.key_obs(self.mission, self.agent_id), obs)
+        self._seq += 1
+        self.frames_published += 1
+
+    def _forward_mocap(self, pose: MapPose) -> None:
+        n, e, d, yaw = self.frame.pose_to_ned(pose)
+        try:
+            if self.g.mocap_forward == "odometry":
+                self.link.send_odometry(n, e, d, 0.0, 0.0, yaw)
+            else:
+                self.link.send_vision_position_estimate(n, e, d, 0.0, 0.0, yaw)
+        except LinkError:
+            log.debug("mocap forward failed", exc_info=True)
+
+    # ------------------------------------------------------------------------------ control
+
+    def _control_loop(self) -> None:
+        period = 1.0 / self.control_hz
+        next_status = 0.0
+        if self.link is not None and self.g.auto_takeoff and self.interlock.enabled and self.link.wait_heartbeat(10.0):
+            self._handle(Command(agent_id=self.agent_id, seq=0, vehicle="takeoff"))
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                self._check_link(now)
+                item = self._commands.get(timeout_s=0.0)
+                if item is not None:
+                    self.command_watchdog.feed(now)
+                    self._handle(item)
+                self._track(time.monotonic())
+                self._watchdog(time.monotonic())
+                if now >= next_status:
+                    self._publish_status()
+                    next_status = now + 1.0 / self.status_hz
+            except Exception:  # the control loop must survive anything one command does
+                log.exception("gateway control step failed")
+            self._stop.wait(max(0.0, period - (time.monotonic() - now)))
+
+    def _check_link(self, now: float) -> None:
+        if self.link is None:
+            return
+        ok = self.link.link_ok(now)
+        if ok and not self._streams_requested:
+            try:
+                rate = self.g.stream_hz
+                self.link.request_streams({
+                    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: rate, mav.MAVLINK_MSG_ID_ATTITUDE: rate,
+                    mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0})
+                self._streams_requested = True
+            except LinkError as exc:
+                log.warning("stream request failed: %s", exc)
+        if ok != self._link_was_ok:
+            if ok:
+                if self._link_lost:
+                    self._event("recovered", {"fault": "autopilot_link"})
+                else:
+                    self._event("info", {"info": "autopilot link up"})
+                self._link_lost = False
+            elif self._link_was_ok:
+                self._link_lost = True
+                age = self.link.heartbeat_age(now)
+                self._event("fault", {"fault": "autopilot_link", "detail": f"no heartbeat for {age:.1f} s; "
+                                      "the autopilot's own GCS failsafe applies"})
+                self._streams_requested = False  # an autopilot that rebooted forgot the intervals
+                if self._active is not None:
+                    self._finish("timed_out", "autopilot link lost")
+                self._publish_status()
+            self._link_was_ok = ok
+
+    def _track(self, now: float) -> None:
+        if self._active is None:
+            return
+        pose = self.current_pose()
+        if pose is None:
+            return
+        step = self._active.tracker.step(now, pose)
+        if step.setpoint is not None:
+            self._send_setpoint(step.setpoint)
+        if step.outcome is not None:
+            self._finish(step.outcome, "" if step.outcome == "reached" else "target not reached in time")
+
+    def _watchdog(self, now: float) -> None:
+        if self._active is not None or self._holding or not self._flying():
+            return
+        if self.command_watchdog.fired(now):
+            pose = self.current_pose()
+            if pose is not None:
+                self._send_setpoint(pose)
+                self._holding = True
+                self._event("fault", {"fault": "command_watchdog", "action": "hold",
+                                      "detail": f"no command for {self.g.watchdog_s} s"})
+
+    def _flying(self) -> bool:
+        pose = self.current_pose()
+        return (self.link is not None and self.link.telemetry.armed and pose is not None
+                and pose.z > AIRBORNE_FRACTION * self.g.flight_height_m)
+
+    def _send_setpoint(self, target: MapPose) -> None:
+        # the last line of defence: nothing outside the fence ever leaves the gateway
+        if not self.envelope.fence.contains(target.x, target.y, target.z):
+            log.error("refusing to send a setpoint outside the fence: %s", target)
+            return
+        self.link.send_position_target(*self.frame.pose_to_ned(target))
+
+    # ------------------------------------------------------------------------------ commands
+
+    def _result(self, cmd: Command, status: str, reason: str = "", started: float | None = None) -> None:
+        pose = self.current_pose()
+        res = CommandResult(agent_id=self.agent_id, seq=cmd.seq, status=status, reason=reason,
+                            pose=None if pose is None else pose.pose2d,
+                            elapsed_s=0.0 if started is None else max(0.0, time.monotonic() - started))
+        self.node.publish(bus.key_cmd_result(self.mission, self.agent_id), res)
+        if status == "refused":
+            log.info("refused command %s: %s", cmd.seq, reason)
+
+    def _finish(self, outcome: str, reason: str) -> None:
+        active, self._active = self._active, None
+        if active is not None:
+            self._result(active.command, outcome, reason, active.tracker.started_at)
+            if active.kind == "land" and outcome == "reached":
+                self._holding = False
+
+    def _start(self, cmd: Command, kind: str, start: MapPose, target: MapPose, timeout_s: float,
+               send_setpoints: bool = True) -> None:
+        if self._active is not None:
+            self._finish("refused", f"preempted by command {cmd.seq}")
+        self._holding = False
+        self._active = _Active(cmd, SetpointTracker(
+            start, target, time.monotonic(), self.envelope, timeout_s=timeout_s,
+            position_tolerance_m=self.g.position_tolerance_m, yaw_tolerance_rad=math.radians(self.g.yaw_tolerance_deg),
+            send_setpoints=send_setpoints), kind)
+
+    def _handle(self, cmd: Command) -> None:
+        if cmd.agent_id != self.agent_id:
+            self._result(cmd, "refused", f"command for agent {cmd.agent_id} reached gateway {self.agent_id}")
+            return
+        if cmd.vehicle in ("enable_arming", "disable_arming"):
+            (self.interlock.enable if cmd.vehicle == "enable_arming" else self.interlock.disable)()
+            self._event("info", {"info": f"arming interlock {'enabled' if self.interlock.enabled else 'disabled'}"})
+            self._result(cmd, "reached")
+            return
+        if self.link is None:
+            self._result(cmd, "refused", "no vehicle: this gateway only replays a recording")
+            return
+        if not self.link.link_ok():
+            self._result(cmd, "refused", "autopilot link down")
+            return
+        try:
+            if cmd.vehicle is not None:
+                self._vehicle_command(cmd)
+            else:
+                self._motion_command(cmd)
+        except LinkError as exc:
+            self._result(cmd, "refused", str(exc))
+
+    def _vehicle_command(self, cmd: Command) -> None:
+        pose = self.current_pose()
+        if cmd.vehicle in ("arm", "takeoff"):
+            verdict = self.interlock.check_arm()
+            if not verdict.ok:
+                self._result(cmd, "refused", verdict.reason)
+                return
+        if cmd.vehicle == "arm":
+            self.link.set_mode("GUIDED")
+            self.link.arm()
+            self._result(cmd, "reached")
+        elif cmd.vehicle == "disarm":
+            self.link.disarm()
+            self._result(cmd, "reached")
+        elif cmd.vehicle == "takeoff":
+            if pose is None:
+                self._result(cmd, "refused", "no pose from the autopilot (EKF / stream)")
+                return
+            target = MapPose(pose.x, pose.y, self.g.flight_height_m, pose.theta)
+            verdict = self.envelope.check(pose, target)
+            if not verdict.ok:
+                self._result(cmd, "refused", verdict.reason)
+                return
+            self.link.set_mode("GUIDED")
+            if not self.link.telemetry.armed:
+                self.link.arm()
+            self.link.takeoff(self.g.flight_height_m)
+            self._start(cmd, "takeoff", pose, target, timeout_s=max(15.0, self.g.command_timeout_s),
+                        send_setpoints=False)
+        elif cmd.vehicle == "land":
+            self.link.land()
+            if pose is None:
+                self._result(cmd, "reached", "landing commanded; no pose to follow it")
+            else:
+                self._start(cmd, "land", pose, MapPose(pose.x, pose.y, 0.0, pose.theta),
+                            timeout_s=max(20.0, self.g.command_timeout_s), send_setpoints=False)
+        elif cmd.vehicle == "hold":
+            if pose is None:
+                self._result(cmd, "refused", "no pose to hold")
+                return
+            if self._active is not None:
+                self._finish("refused", f"preempted by hold {cmd.seq}")
+            self._send_setpoint(pose)
+            self._holding = True
+            self._result(cmd, "reached")
+
+    def _motion_command(self, cmd: Command) -> None:
+        pose = self.current_pose()
+        if pose is None:
+            self._result(cmd, "refused", "no pose from the autopilot (EKF / stream)")
+            return
+        if not self._flying():
+            self._result(cmd, "refused", "not flying: arm and take off first")
+            return
+        if cmd.action is not None:
+            p = self.cfg.planning
+            target = action_target(cmd.action, pose, p.forward_step_m, math.radians(p.turn_deg),
+                                   math.radians(p.small_turn_deg))
+            if cmd.action == Action.STOP:
+                if self._active is not None:
+                    self._finish("refused", f"preempted by STOP {cmd.seq}")
+                self._send_setpoint(pose)
+                self._holding = True
+                self._result(cmd, "reached")
+                return
+        else:
+            sp = cmd.setpoint
+            target = MapPose(sp.x, sp.y, pose.z if sp.z is None else sp.z, sp.theta)
+        verdict = self.envelope.check(pose, target)
+        if not verdict.ok:
+            self._result(cmd, "refused", verdict.reason)
+            return
+        self._start(cmd, "action" if cmd.action is not None else "setpoint", pose, target, self.g.command_timeout_s)
+
+    # ------------------------------------------------------------------------------ status and events
+
+    def _publish_status(self) -> None:
+        pose = self.current_pose()
+        if self.link is None:
+            status = VehicleStatus(agent_id=self.agent_id, mode="REPLAY", armed=False, ekf_ok=False, link_ok=False,
+                                   arming_enabled=self.interlock.enabled, why="replay only: no vehicle")
+        else:
+            tel = self.link.telemetry
+            ok = self.link.link_ok()
+            age = self.link.heartbeat_age()
+            why = "" if ok else ("no heartbeat yet" if age is None else f"autopilot silent for {age:.1f} s")
+            status = VehicleStatus(
+                agent_id=self.agent_id, mode=tel.mode, armed=tel.armed, battery_voltage_v=tel.battery_voltage_v,
+                battery_remaining_pct=tel.battery_remaining_pct, ekf_ok=tel.ekf_ok, link_ok=ok,
+                arming_enabled=self.interlock.enabled, pose=None if pose is None else pose.pose2d,
+                altitude_m=None if pose is None else pose.z, heartbeat_age_s=age, why=why)
+        self.node.publish(bus.key_vehicle(self.mission, self.agent_id), status)
+
+    def _event(self, kind: str, payload: dict) -> None:
+        self.node.publish(bus.key_events(self.mission),
+                          Event(kind=kind, source=f"gateway/{self.agent_id}", payload=payload))
+
+
+def build(cfg: GoalVLMConfig, node: bus.Node | None = None) -> Gateway:
+    """The gateway of ``cfg`` (link started, source opened); ``node`` defaults to one from ``cfg.bus``."""
+    g = cfg.gateway
+    source = None
+    if g.source != "none":
+        source = open_source(g.source, g.recording_path, loop=g.recording_loop,
+                             rate_hz=g.frame_hz if g.source == "recording" else None)
+    link = None
+    if g.mavlink_url != "none":
+        link = MavlinkLink(g.mavlink_url, baud=g.mavlink_baud, source_system=g.source_system,
+                           source_component=g.source_component, heartbeat_hz=g.heartbeat_hz,
+                           link_timeout_s=g.link_timeout_s).start()
+    node = node or bus.Node.from_config(cfg.bus, "gateway", g.agent_id)
+    return Gateway(cfg, node, link, source)
+
+
+def run(cfg: GoalVLMConfig, host: str | None = None, port: int | None = None, log_level: str = "info") -> int:
+    """``goalvlm serve gateway``: run until SIGINT / SIGTERM (``host``/``port`` unused: no HTTP)."""
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        gateway = build(cfg).start()
+    except (SourceUnavailable, ConnectionError) as exc:
+        raise ValueError(str(exc)) from exc
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    log.info("gateway %s up (mission %s, mavlink %s, source %s)", cfg.gateway.agent_id, gateway.mission,
+             cfg.gateway.mavlink_url, cfg.gateway.source)
+    done.wait()
+    gateway.stop()
+    if gateway.link is not None:
+        gateway.link.close()
+    if gateway.source is not None:
+        gateway.source.close()
+    gateway.node.close()
+    return 0
