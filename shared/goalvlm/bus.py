@@ -13,6 +13,9 @@ Key space (``<m>`` = mission name, ``<id>`` = agent id, both plain segments ``[A
     goalvlm/<m>/frontiers/assignment    Assignment        fusion -> agents
     goalvlm/<m>/task                    Task              mission -> agents (publication and queryable)
     goalvlm/<m>/events                  Event             any -> mission / operators
+    goalvlm/<m>/sim/control             SimControl        mission -> sim
+    goalvlm/<m>/sim/report              SimReport         sim -> mission / operators
+    goalvlm/<m>/diag/<service>/<id>     Event             queryable: a node's drop counters and status
     goalvlm/<m>/alive/<service>/<id>    liveliness token of every running service
     goalvlm/<m>/claim/<service>/<id>/<zid>  liveliness token while a replica claims an id
 
@@ -109,6 +112,19 @@ def key_task(mission: str) -> str:
 
 def key_events(mission: str) -> str:
     return f"{ROOT}/{_seg(mission, 'mission')}/events"
+
+
+def key_sim_control(mission: str) -> str:
+    return f"{ROOT}/{_seg(mission, 'mission')}/sim/control"
+
+
+def key_sim_report(mission: str) -> str:
+    return f"{ROOT}/{_seg(mission, 'mission')}/sim/report"
+
+
+def key_diag(mission: str, service: str, node_id: int | str) -> str:
+    """The diagnostics queryable of one node (drop counters, status), answered with an ``Event``."""
+    return f"{ROOT}/{_seg(mission, 'mission')}/diag/{_seg(service, 'service')}/{_seg(node_id, 'id')}"
 
 
 def key_alive(mission: str, service: str, node_id: int | str) -> str:

@@ -551,6 +551,7 @@ class FusedMap(Message):
     """The max-fused map of all agents (fusion -> agents; also served on a queryable)."""
 
     KIND: ClassVar[str] = "fused_map"
+    VERSION: ClassVar[int] = 2  # v2: contributor_seqs
 
     version: int = Field(ge=0)  # grows by one per published fusion
     timestamp: float = Field(default_factory=time.time)
@@ -559,6 +560,9 @@ class FusedMap(Message):
     channels: MapChannels  # (C, H, W)
     contributors: list[int] = Field(default_factory=list)  # agent ids whose maps are in it
     agent_poses: dict[int, Pose2D] = Field(default_factory=dict)
+    # the seq of the latest map update of every contributor that is in it: an agent in lockstep waits
+    # for the fused map of its own step (every contributor at >= its seq)
+    contributor_seqs: dict[int, int] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _channels_named(self) -> FusedMap:
@@ -664,6 +668,65 @@ class Event(Message):
     source: str  # "<service>/<id>"
     timestamp: float = Field(default_factory=time.time)
     payload: dict[str, JsonValue] = Field(default_factory=dict)
+
+
+class SimControl(Message):
+    """What the mission asks of the simulator service (mission -> sim).
+
+    ``load`` builds the world of an episode (``split``, ``episode_index``, ``seed``, ``num_agents``,
+    ``house``); ``run`` plays subtask ``subtask_index`` in lockstep until an agent STOPs or ``step_budget``
+    steps have passed; ``halt`` ends a running subtask now. Every request is answered by ``SimReport``s
+    carrying its ``request_id``.
+    """
+
+    KIND: ClassVar[str] = "sim_control"
+
+    request_id: int = Field(ge=0)
+    op: Literal["load", "run", "halt"]
+    timestamp: float = Field(default_factory=time.time)
+    split: str | None = None
+    episode_index: int | None = Field(default=None, ge=0)
+    seed: int | None = None
+    num_agents: int | None = Field(default=None, ge=1)
+    house: str = "default"  # a named house size of goalvlm.runtime.episodes
+    episode_id: str | None = None
+    subtask_index: int | None = Field(default=None, ge=0)
+    step_budget: int | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _fields_of_op(self) -> SimControl:
+        if self.op == "load" and (self.split is None or self.episode_index is None or self.num_agents is None):
+            raise ValueError("a load request needs split, episode_index and num_agents")
+        if self.op == "run" and (self.episode_id is None or self.subtask_index is None or self.step_budget is None):
+            raise ValueError("a run request needs episode_id, subtask_index and step_budget")
+        return self
+
+
+class SimReport(Message):
+    """The simulator's answer to a ``SimControl`` (sim -> mission, operators).
+
+    ``loaded``: the world is built, ``poses`` are the start poses. ``step``: one lockstep step was played
+    (progress). ``subtask_end``: the subtask is over -- ``stop_agent`` is the lowest agent id that sent
+    STOP (``None``: the budget ran out or it was halted); ``trajectory`` holds every agent's ``(x, y)``
+    before the first step and after each step (``(T+1, N, 2)``). ``error``: the request failed (``error``).
+    """
+
+    KIND: ClassVar[str] = "sim_report"
+
+    request_id: int = Field(ge=0)
+    status: Literal["loaded", "step", "subtask_end", "error"]
+    timestamp: float = Field(default_factory=time.time)
+    episode_id: str | None = None
+    subtask_index: int | None = None
+    step: int = Field(default=0, ge=0)  # steps played in this subtask
+    seq: int = Field(default=0, ge=0)  # the observation seq of the last step
+    poses: dict[int, Pose2D] = Field(default_factory=dict)
+    live_agents: list[int] = Field(default_factory=list)
+    stop_agent: int | None = None
+    halted: bool = False
+    missing_commands: int = Field(default=0, ge=0)  # (agent, step) pairs without a command in time
+    trajectory: list[list[tuple[float, float]]] = Field(default_factory=list)
+    error: str = ""
 
 
 class VehicleStatus(Message):
