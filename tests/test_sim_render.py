@@ -163,3 +163,20 @@ def test_bad_input_is_rejected(scene, intr, renderer):
 
     with pytest.raises(ValueError):
         Renderer(Broken(), intr)
+
+
+def test_agent_pixel_window_never_cuts_the_silhouette(scene, intr, monkeypatch):
+    fast = Renderer(scene, intr)
+    slow = Renderer(scene, intr)
+    monkeypatch.setattr(slow, "_agent_pixels", lambda *a: np.arange(slow.num_pixels))
+    seen = 0
+    for bearing in np.radians([0, 15, 25, 35, 60, 100, 180]):
+        for dist in (0.4, 0.8, 1.5):
+            other = OtherAgent(dist * math.cos(bearing), 0.3 + dist * math.sin(bearing), 0.17, 1.41, 1)
+            for elev in (0.0, math.radians(-30)):
+                a = fast.render((0.0, 0.3, 0.0), H_CAM, elev, [other])
+                b = slow.render((0.0, 0.3, 0.0), H_CAM, elev, [other])
+                np.testing.assert_array_equal(a.instance_ids, b.instance_ids)
+                np.testing.assert_array_equal(a.depth, b.depth)
+                seen += int((a.instance_ids < 0).any())
+    assert seen >= 10

@@ -94,13 +94,25 @@ def _shade_of(cos_light: np.ndarray) -> np.ndarray:
     return (AMBIENT + DIFFUSE * (0.5 + 0.5 * cos_light) ** 2).astype(np.float32)
 
 
-def _lattice_noise(points: np.ndarray, cell_m: float) -> np.ndarray:
-    """Per-lattice-cell pseudo-random values in [0, 1) of world points (a cheap, deterministic texture)."""
-    # int32 arithmetic wraps on purpose (it is a hash); int64 would be twice as slow
-    cells = np.floor(points * np.float32(1.0 / cell_m)).astype(np.int32)
-    h = (cells[:, 0] * np.int32(73856093)) ^ (cells[:, 1] * np.int32(19349663)) ^ (cells[:, 2] * np.int32(83492791))
-    h = (h ^ (h >> 13)) * np.int32(1274126177)
-    return ((h >> 7) & 0xFFFF).astype(np.float32) * np.float32(1.0 / 65536.0)
+TEXTURE_CELL_M = 0.075  # fine value-noise cell; the coarse one is 4x larger
+_TEXTURE_PERIOD = 64  # cells per axis before the pattern repeats (4.8 m)
+_TEXTURE_OFFSET = 4096.0  # keeps world cell indices positive so a cast to int is a floor
+
+
+def _texture_table(strength: float, seed: int = 20240531) -> np.ndarray:
+    """Two-octave value noise on a periodic 3-D lattice, flattened: one gather per pixel textures a frame."""
+    rng = np.random.default_rng(seed)
+    n = _TEXTURE_PERIOD
+    fine = rng.random((n, n, n), dtype=np.float32)
+    coarse = rng.random((n // 4, n // 4, n // 4), dtype=np.float32)
+    coarse = coarse.repeat(4, 0).repeat(4, 1).repeat(4, 2)
+    return ((1.0 - strength) + strength * (0.6 * fine + 0.4 * coarse)).astype(np.float32).ravel()
+
+
+def _texture_index(points: np.ndarray) -> np.ndarray:
+    q = (points * np.float32(1.0 / TEXTURE_CELL_M) + np.float32(_TEXTURE_OFFSET)).astype(np.int32)
+    q &= _TEXTURE_PERIOD - 1
+    return (q[:, 0] << 12) | (q[:, 1] << 6) | q[:, 2]
 
 
 def _parse_agents(other_agents: Sequence) -> list[OtherAgent]:
@@ -144,6 +156,7 @@ class Renderer:
         self.intr = intr
         self.max_range_m = float(max_range_m) if max_range_m else NO_HIT_RANGE_M
         self.texture_strength = float(texture_strength)
+        self._texture = _texture_table(self.texture_strength)
 
         self._embree = rtcore_scene.EmbreeScene()
         triangles = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float32)[faces])
@@ -162,6 +175,7 @@ class Renderer:
             np.concatenate([color * shade_back[:, None], miss]),
         ]).astype(np.float32)
         self._normals = np.concatenate([normals, np.zeros((1, 3), np.float32)])
+        self._face_point = np.asarray(mesh.vertices, dtype=np.float32)[faces[:, 0]]
         self._face_instance = np.concatenate([face_instance, np.zeros(1, np.int32)])
         material = getattr(scene, "face_material", None)
         material = np.zeros(n_faces, np.uint8) if material is None else np.asarray(material, np.uint8)
@@ -175,8 +189,9 @@ class Renderer:
         self._dirs_cam = np.stack(
             [(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fz, np.ones_like(uu)], axis=-1
         ).reshape(-1, 3).astype(np.float32)
+        self._ray_x = np.ascontiguousarray(self._dirs_cam[:, 0])
+        self._ray_y = np.ascontiguousarray(self._dirs_cam[:, 1])
         n = intr.width * intr.height
-        self._origins = np.zeros((n, 3), np.float32)
         self._tmax = np.full(n, self.max_range_m, np.float32)
 
     @property
@@ -189,7 +204,11 @@ class Renderer:
         world-from-camera rotation ``(3, 3)``."""
         x, y, theta = (float(v) for v in pose)
         rot = camera_rotation(theta, elevation).astype(np.float32)
-        return np.array([x, y, camera_height], np.float32), self._dirs_cam @ rot.T, rot
+        # column by column from contiguous x, y (optical z is 1): faster than a (N, 3) @ (3, 3) matmul
+        dirs = np.empty((len(self._ray_x), 3), np.float32)
+        for k in range(3):
+            dirs[:, k] = self._ray_x * rot[k, 0] + self._ray_y * rot[k, 1] + rot[k, 2]
+        return np.array([x, y, camera_height], np.float32), dirs, rot
 
     def render(
         self,
@@ -205,12 +224,14 @@ class Renderer:
                              f"{camera_height}, {elevation}")
         agents = _parse_agents(other_agents)
         origin, dirs, rot = self.camera_rays(pose, camera_height, elevation)
-        self._origins[:] = origin
-        hits = self._embree.run(self._origins, dirs, dists=self._tmax.copy(), output=1)
+        origins = np.broadcast_to(origin, dirs.shape)  # one shared origin, no (N, 3) copy
+        hits = self._embree.run(origins, dirs, dists=self._tmax.copy(), output=1)
         prim, hit, t = self._hit_faces(hits)
         depth = np.where(hit, t, np.float32(0.0))
-        ids = self._face_instance[prim]
-        rgb = self._shade(prim, hit, hits["Ng"], dirs, origin + dirs * depth[:, None])
+        ids = np.take(self._face_instance, prim)
+        # all primary rays start at the camera, so the side of a face they meet is per face, not per ray
+        back_face = np.append(np.einsum("ij,ij->i", self._normals[:-1], origin - self._face_point) < 0, False)
+        rgb = self._shade(prim, hit, np.take(back_face, prim), origin + dirs * depth[:, None])
         if self._has_special:
             self._mirror_and_glass(prim, hit, t, dirs, origin, depth, rgb)
 
@@ -230,15 +251,11 @@ class Renderer:
         hit = prim >= 0
         return np.where(hit, prim, len(self._face_instance) - 1), hit, hits["tfar"]
 
-    def _shade(self, prim: np.ndarray, hit: np.ndarray, ng: np.ndarray, dirs: np.ndarray,
-               points: np.ndarray) -> np.ndarray:
-        """Float RGB ``(n, 3)`` of ray hits: pre-lit face colour of the side met, times the texture."""
-        # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
-        back = np.einsum("ij,ij->i", ng, dirs) > 0
+    def _shade(self, prim: np.ndarray, hit: np.ndarray, back: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Float RGB ``(n, 3)`` of ray hits: pre-lit colour of the face side met (``back``), times the texture."""
         rgb = np.take(self._lit, prim + back * len(self._face_instance), axis=0)
         if self.texture_strength > 0:
-            noise = 0.6 * _lattice_noise(points, 0.07) + 0.4 * _lattice_noise(points, 0.31)
-            texture = np.float32(1.0 - self.texture_strength) + np.float32(self.texture_strength) * noise
+            texture = np.take(self._texture, _texture_index(points))
             rgb *= np.where(hit, texture, np.float32(1.0))[:, None]
         return rgb
 
@@ -247,7 +264,7 @@ class Renderer:
         """One secondary ray for mirror and glass pixels, as a real RGB-D sensor sees them: a mirror shows
         (and ranges) the reflected room at the folded path length, a pane of glass is mostly transparent to
         colour and fully to depth. The instance id stays the mirror's / pane's."""
-        material = self._material[prim]
+        material = np.take(self._material, prim)
         sel = np.flatnonzero(hit & ((material == MATERIAL_MIRROR) | (material == MATERIAL_GLASS)))
         if len(sel) == 0:
             return
@@ -261,23 +278,33 @@ class Renderer:
         o2 = (p + d2 * step[:, None]).astype(np.float32)
         hits = self._embree.run(o2, d2, dists=np.full(len(sel), self.max_range_m, np.float32), output=1)
         prim2, hit2, t2 = self._hit_faces(hits)
-        rgb2 = self._shade(prim2, hit2, hits["Ng"], d2, o2 + d2 * t2[:, None])
+        # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
+        back2 = np.einsum("ij,ij->i", hits["Ng"], d2) > 0
+        rgb2 = self._shade(prim2, hit2, back2, o2 + d2 * t2[:, None])
         keep = np.where(is_mirror, MIRROR_TINT, GLASS_TINT).astype(np.float32)[:, None]
         rgb[sel] = keep * rgb[sel] + (1.0 - keep) * rgb2
         depth[sel] = np.where(hit2, t[sel] + step + t2, np.float32(0.0))
 
     def _agent_pixels(self, agent: OtherAgent, origin: np.ndarray, rot: np.ndarray) -> np.ndarray | None:
-        """Flat indices of the pixels that can see the agent's cylinder (its projected bounding box), all
-        pixels when the box reaches behind the camera, ``None`` when it is out of view."""
-        r = agent.radius
+        """Flat indices of the pixels that can see the agent's cylinder: the image rectangle bounding the
+        projection of its bounding box clipped to the space in front of the camera; ``None`` when out of view."""
+        r, near = agent.radius, 0.02
         corners = np.array([[agent.x + sx * r, agent.y + sy * r, z]
-                            for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, agent.height)], np.float32)
-        cam = (corners - origin) @ rot  # rows are R^T (p - o)
+                            for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, agent.height)])
+        cam = (corners - origin) @ rot.astype(np.float64)  # rows are R^T (p - o): optical-frame corners
+        front = cam[:, 2] > near
+        if not front.any():
+            return None
+        pts = [cam[front]]
+        # where the box reaches behind the camera, its silhouette is bounded by the box cut at the near plane
+        for i in np.flatnonzero(front):
+            for j in np.flatnonzero(~front):
+                f = (near - cam[i, 2]) / (cam[j, 2] - cam[i, 2])
+                pts.append((cam[i] + f * (cam[j] - cam[i]))[None])
+        p = np.concatenate(pts)
         intr = self.intr
-        if (cam[:, 2] <= 1e-3).any():
-            return np.arange(self.num_pixels)
-        u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
-        v = intr.fz * cam[:, 1] / cam[:, 2] + intr.cy
+        u = intr.fx * p[:, 0] / p[:, 2] + intr.cx
+        v = intr.fz * p[:, 1] / p[:, 2] + intr.cy
         u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, intr.width)
         v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, intr.height)
         if u0 >= u1 or v0 >= v1:
