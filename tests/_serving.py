@@ -47,8 +47,10 @@ def scene(height: int = 120, width: int = 160, seed: int = 0) -> tuple[np.ndarra
     ids[20:70, 30:80] = 5
     ids[75:110, 10:60] = 7
     ids[10:40, 100:150] = 300
-    depth = np.full((height, width), 2.5, np.float32)
-    depth[ids == 7] = 1.8
+    ids[90:118, 120:140] = -2  # another agent (renderer convention: agent k is -(k + 1))
+    # metric depth that no millimetre grid holds exactly: the wire must not perturb the sim's seeded noise
+    depth = (2.5 + 0.3 * rng.random((height, width))).astype(np.float32)
+    depth[ids == 7] = 1.8123
     instances = {
         5: InstanceInfo(5, "refrigerator", "a white refrigerator", "kitchen"),
         7: InstanceInfo(7, "sofa", "a grey fabric sofa", "living room"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import io
+import zlib
 
 import numpy as np
 import pytest
@@ -109,17 +110,41 @@ def _gt_scene():
     return scene()
 
 
-def test_detect_request_round_trip_carries_16_bit_ids_and_millimetre_depth():
+def test_detect_request_round_trip_is_exact_for_ids_agents_and_depth():
     rgb, gt = _gt_scene()
     req = api.encode_detect_request(rgb, ["fridge", "sofa"], 0.4, gt)
     wire = api.DetectRequest.model_validate_json(req.model_dump_json())
     rgb2, prompts, threshold, gt2 = api.decode_detect_request(wire)
     np.testing.assert_array_equal(rgb2, rgb)
     assert prompts == ["fridge", "sofa"] and threshold == 0.4
+    assert gt2.instance_ids.dtype == np.int32
     np.testing.assert_array_equal(gt2.instance_ids, gt.instance_ids)
-    assert gt2.instance_ids.max() == 300
-    np.testing.assert_allclose(gt2.depth, gt.depth, atol=5e-4)
+    assert gt2.instance_ids.max() == 300 and gt2.instance_ids.min() == -2
+    assert gt2.depth.dtype == np.float32
+    np.testing.assert_array_equal(gt2.depth, gt.depth)
     assert gt2.instances[7].category == "sofa" and gt2.instances[300].room == "bathroom"
+
+
+def test_millimetre_png_depth_is_the_compact_option():
+    rgb, gt = _gt_scene()
+    req = api.encode_detect_request(rgb, ["fridge"], 0.4, gt, depth_encoding="png_mm")
+    assert req.ground_truth.depth_f32 is None and req.ground_truth.depth_mm_png
+    depth = api.decode_detect_request(req)[3].depth
+    np.testing.assert_allclose(depth, gt.depth, atol=5e-4)
+    with pytest.raises(ValidationError, match="not both"):
+        api.GroundTruthModel(instance_ids_png="AA==", depth_f32="AA==", depth_mm_png="AA==")
+
+
+def test_bad_exact_depth_is_a_decode_error():
+    rgb, gt = _gt_scene()
+    req = api.encode_detect_request(rgb, ["fridge"], 0.3, gt)
+    req.ground_truth.depth_f32 = base64.b64encode(b"not zlib at all").decode()
+    with pytest.raises(DecodeError, match="not zlib"):
+        api.decode_detect_request(req)
+    bomb = zlib.compress(bytes(50_000_000))  # ~50 kB that would expand to 50 MB
+    req.ground_truth.depth_f32 = base64.b64encode(bomb).decode()
+    with pytest.raises(DecodeError, match="float32 values but the image is 160x120"):
+        api.decode_detect_request(req)
 
 
 def test_ground_truth_of_another_size_is_refused():
@@ -128,7 +153,7 @@ def test_ground_truth_of_another_size_is_refused():
     req.ground_truth.instance_ids_png = b64encode_image(np.zeros((10, 10), np.uint16))
     with pytest.raises(DecodeError, match="instance ids are 10x10 but the image is 160x120"):
         api.decode_detect_request(req)
-    req = api.encode_detect_request(rgb, ["fridge"], 0.3, gt)
+    req = api.encode_detect_request(rgb, ["fridge"], 0.3, gt, depth_encoding="png_mm")
     req.ground_truth.depth_mm_png = b64encode_image(np.zeros((120, 150), np.uint16))
     with pytest.raises(DecodeError, match="depth is 150x120"):
         api.decode_detect_request(req)

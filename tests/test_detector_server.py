@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 
 import httpx
 import numpy as np
@@ -66,7 +67,6 @@ def test_detections_over_http_equal_the_in_process_backend(server):
     np.testing.assert_allclose([d.score for d in remote], [d.score for d in local], rtol=1e-6)
     for a, b in zip(remote, local, strict=True):
         np.testing.assert_array_equal(a.mask, b.mask)
-    assert any(d.box[0] >= 100 for d in remote if d.prompt == "toilet")  # id 300 survived the 16-bit PNG
 
 
 def test_response_shape_and_timing(server):
@@ -127,9 +127,14 @@ def test_ground_truth_of_the_wrong_size_is_400(server):
     resp = _post(server, body)
     assert resp.status_code == 400 and "instance ids are 80x60 but the image is 160x120" in resp.json()["detail"]
     body = _body()
+    body["ground_truth"]["depth_f32"] = b64(zlib.compress(np.zeros((120, 161), "<f4").tobytes()))
+    resp = _post(server, body)
+    assert resp.status_code == 400 and "depth holds" in resp.json()["detail"]
+    body = _body()
+    del body["ground_truth"]["depth_f32"]
     body["ground_truth"]["depth_mm_png"] = b64encode_image(np.zeros((120, 161), np.uint16))
     resp = _post(server, body)
-    assert resp.status_code == 400 and "depth" in resp.json()["detail"]
+    assert resp.status_code == 400 and "depth is 161x120" in resp.json()["detail"]
 
 
 def test_sim_backend_without_ground_truth_is_400(server):

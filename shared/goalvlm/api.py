@@ -5,9 +5,12 @@ Wire encodings (see ``goalvlm.codec``):
 
 * images are base64 strings of PNG or JPEG bytes inside the JSON body (PNG is lossless, JPEG ~5x smaller);
 * masks are COCO-style uncompressed RLE, column-major, starting with a run of zeros (``RLEMask``);
-* the ground-truth block carries the instance-id image as a base64 **16-bit single-channel PNG** (ids
-  1..65535; 0 = background / structure), the instance table, and optionally depth as a base64 16-bit PNG
-  in **millimetres** (0 = no reading).
+* the ground-truth block carries the instance-id image as a base64 **16-bit single-channel PNG** whose
+  values are the ids as two's-complement int16 (0 = structure, 1..32767 = scene instances, negative =
+  other agents), the instance table, and optionally depth, either exact (``depth_f32``: base64 of the
+  zlib-compressed little-endian float32 ``(H, W)`` array, metres; the default, so the ``sim`` backend's
+  seeded noise is the same over HTTP as in process) or compact (``depth_mm_png``: a 16-bit PNG in
+  millimetres, 0 = no reading).
 
 Schema violations are answered with 422, images that cannot be decoded or whose sizes disagree with 400
 (``codec.DecodeError`` from the ``decode_*`` converters).
@@ -15,13 +18,15 @@ Schema violations are answered with 422, images that cannot be decoded or whose 
 
 from __future__ import annotations
 
+import base64
+import zlib
 from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
 
 from goalvlm import perception as P
-from goalvlm.codec import DecodeError, b64decode_image, b64encode_image, rle_decode, rle_encode
+from goalvlm.codec import DecodeError, b64decode, b64decode_image, b64encode_image, rle_decode, rle_encode
 
 API_VERSION = "v1"
 MAX_PROMPTS = 64
@@ -63,7 +68,7 @@ class RLEMask(_Model):
 
 
 class InstanceModel(_Model):
-    instance_id: int = Field(ge=1, le=65535)
+    instance_id: int = Field(ge=1, le=32767)
     category: str
     description: str = ""
     room: str = ""
@@ -73,9 +78,19 @@ class InstanceModel(_Model):
 class GroundTruthModel(_Model):
     """Simulator ground truth (only the ``sim`` backend reads it)."""
 
-    instance_ids_png: ImageB64 = Field(description="base64 16-bit (or 8-bit) single-channel PNG of instance ids")
-    instances: list[InstanceModel] = Field(default_factory=list, max_length=65535)
+    instance_ids_png: ImageB64 = Field(
+        description="base64 16-bit single-channel PNG of instance ids as two's-complement int16 "
+                    "(0 structure, > 0 instances, < 0 other agents)")
+    instances: list[InstanceModel] = Field(default_factory=list, max_length=32767)
+    depth_f32: str | None = Field(None, min_length=1, description="base64 of zlib-compressed little-endian "
+                                                                 "float32 (H, W) depth in metres (exact)")
     depth_mm_png: ImageB64 | None = Field(None, description="base64 16-bit single-channel PNG, depth in millimetres")
+
+    @model_validator(mode="after")
+    def _one_depth(self) -> GroundTruthModel:
+        if self.depth_f32 is not None and self.depth_mm_png is not None:
+            raise ValueError("give depth as depth_f32 or depth_mm_png, not both")
+        return self
 
     @field_validator("instances")
     @classmethod
@@ -184,23 +199,33 @@ def encode_detect_request(
     threshold: float = 0.3,
     ground_truth: P.GroundTruth | None = None,
     image_format: str = "png",
+    depth_encoding: str = "f32",
 ) -> DetectRequest:
+    """``depth_encoding``: ``f32`` (exact, default) or ``png_mm`` (16-bit millimetres, ~3x smaller)."""
     gt = None
     if ground_truth is not None:
         ids = np.asarray(ground_truth.instance_ids)
-        if ids.size and (ids.min() < 0 or ids.max() > 65535):
-            raise ValueError("instance ids must be in 0..65535 to travel as a 16-bit PNG")
-        depth_png = None
+        if ids.size and (ids.min() < -32768 or ids.max() > 32767):
+            raise ValueError("instance ids must be in -32768..32767 to travel as a 16-bit PNG")
+        depth_f32 = depth_png = None
         if ground_truth.depth is not None:
-            depth = np.nan_to_num(np.asarray(ground_truth.depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-            depth_png = b64encode_image(np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16), "png")
+            depth = np.asarray(ground_truth.depth, dtype=np.float32)
+            if depth_encoding == "f32":
+                raw = zlib.compress(np.ascontiguousarray(depth, dtype="<f4").tobytes(), 1)
+                depth_f32 = base64.b64encode(raw).decode("ascii")
+            elif depth_encoding == "png_mm":
+                mm = np.nan_to_num(depth.astype(np.float64) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
+                depth_png = b64encode_image(np.clip(np.rint(mm), 0, 65535).astype(np.uint16), "png")
+            else:
+                raise ValueError(f"depth_encoding must be f32 or png_mm, got {depth_encoding!r}")
         gt = GroundTruthModel(
-            instance_ids_png=b64encode_image(ids.astype(np.uint16), "png"),
+            instance_ids_png=b64encode_image(ids.astype(np.int16).view(np.uint16), "png"),
             instances=[
                 InstanceModel(instance_id=i.instance_id, category=i.category, description=i.description,
                               room=i.room, attributes=dict(i.attributes))
-                for i in ground_truth.instances.values() if 1 <= i.instance_id <= 65535
+                for i in ground_truth.instances.values() if 1 <= i.instance_id <= 32767
             ],
+            depth_f32=depth_f32,
             depth_mm_png=depth_png,
         )
     return DetectRequest(image=b64encode_image(rgb, image_format), prompts=list(prompts), threshold=threshold,
@@ -216,8 +241,22 @@ def decode_detect_request(req: DetectRequest) -> tuple[np.ndarray, list[str], fl
         if ids.shape != rgb.shape[:2]:
             raise DecodeError(f"ground-truth instance ids are {ids.shape[1]}x{ids.shape[0]} but the image is "
                               f"{rgb.shape[1]}x{rgb.shape[0]}")
+        # 16-bit: two's-complement int16 (negative = agents); an 8-bit PNG can only hold ids 0..255
+        ids = ids.view(np.int16).astype(np.int32) if ids.dtype == np.uint16 else ids.astype(np.int32)
         depth = None
-        if req.ground_truth.depth_mm_png is not None:
+        if req.ground_truth.depth_f32 is not None:
+            expected = rgb.shape[0] * rgb.shape[1] * 4
+            try:
+                # bounded: a small zlib bomb must not expand past what the image size allows
+                raw = zlib.decompressobj().decompress(
+                    b64decode(req.ground_truth.depth_f32, "ground_truth.depth_f32"), expected + 1)
+            except zlib.error as exc:
+                raise DecodeError(f"ground_truth.depth_f32 is not zlib data: {exc}") from None
+            if len(raw) != expected:
+                raise DecodeError(f"ground-truth depth holds {len(raw) // 4}{'+' if len(raw) > expected else ''} "
+                                  f"float32 values but the image is {rgb.shape[1]}x{rgb.shape[0]}")
+            depth = np.frombuffer(raw, dtype="<f4").reshape(rgb.shape[:2]).astype(np.float32)
+        elif req.ground_truth.depth_mm_png is not None:
             depth_mm = b64decode_image(req.ground_truth.depth_mm_png, mode="gray16", what="ground_truth.depth_mm_png")
             if depth_mm.shape != rgb.shape[:2]:
                 raise DecodeError(f"ground-truth depth is {depth_mm.shape[1]}x{depth_mm.shape[0]} but the image is "
@@ -228,7 +267,7 @@ def decode_detect_request(req: DetectRequest) -> tuple[np.ndarray, list[str], fl
                                           room=i.room, attributes=dict(i.attributes))
             for i in req.ground_truth.instances
         }
-        gt = P.GroundTruth(instance_ids=ids.astype(np.int32), instances=instances, depth=depth)
+        gt = P.GroundTruth(instance_ids=ids, instances=instances, depth=depth)
     return rgb, list(req.prompts), float(req.threshold), gt
 
 
@@ -262,15 +301,20 @@ def decode_detect_response(resp: DetectResponse) -> list[P.Detection]:
     return out
 
 
+def _labels(items: list[str], limit: int) -> list[str]:
+    # the policy's own lists may be long or hold blanks; the schema's bounds are for strangers
+    return [s.strip()[:300] for s in items if s.strip()][:limit]
+
+
 def encode_reason_request(request: P.ReasonRequest, image_format: str = "jpeg") -> ReasonRequest:
     return ReasonRequest(
         goal=request.goal,
         frontiers=[FrontierModel(frontier_id=f.frontier_id, distance_m=max(0.0, float(f.distance_m)),
-                                 bearing_rad=float(f.bearing_rad), landmarks=[m for m in f.landmarks if m.strip()])
+                                 bearing_rad=float(f.bearing_rad), landmarks=_labels(f.landmarks, 64))
                    for f in request.frontiers],
         image=None if request.rgb is None else b64encode_image(request.rgb, image_format),
-        visible_labels=[v for v in request.visible_labels if v.strip()],
-        history=list(request.history[-64:]),
+        visible_labels=_labels(request.visible_labels, 256),
+        history=[h[:500] for h in request.history[-64:]],
     )
 
 
