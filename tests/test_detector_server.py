@@ -253,3 +253,40 @@ def test_goalvlm_serve_runs_from_config_and_environment_and_stops_cleanly(tmp_pa
     lines = [json.loads(line) for line in stderr.splitlines() if line.startswith("{")]
     assert any(e.get("msg", "").startswith("Finished server process") for e in lines), stderr[-2000:]
     assert any(e.get("path") == "/v1/detect" and e.get("status") == 413 for e in lines), stderr[-2000:]
+
+
+# --- the sam3 backend behind the server (a tiny random Sam3Model saved to disk, loaded by the registry) ---------
+
+
+def test_sam3_backend_served_end_to_end_with_concurrent_clients(tmp_path):
+    from test_sam3_backend import build_tiny_sam3_checkpoint
+
+    checkpoint = build_tiny_sam3_checkpoint(tmp_path / "tiny-sam3")
+    cfg = GoalVLMConfig.load(detector={"backend": "sam3", "checkpoint": str(checkpoint), "device": "cpu",
+                                       "batch_window_ms": 20.0, "max_batch": 4})
+    app = detector_app_factory()(cfg)
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(4)]
+    with BackgroundServer(app) as url:
+        wait_ready(url, timeout_s=120)
+        assert httpx.get(url + "/ready").json()["backend"] == "sam3"
+        backend = app.state.holder.get()
+        expected = [backend.detect(f, ["chair", "red sofa"], 0.0) for f in frames]
+        answers: dict[int, list] = {}
+
+        def call(i: int) -> None:
+            with DetectorClient(url, timeout_s=60, image_format="png") as client:
+                answers[i] = client.detect(frames[i], ["chair", "red sofa"], 0.0)
+
+        threads = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    for i in range(4):
+        got, want = answers[i], expected[i]
+        assert got and [(d.prompt, d.box) for d in got] == [(d.prompt, d.box) for d in want]
+        np.testing.assert_allclose([d.score for d in got], [d.score for d in want], rtol=1e-4, atol=1e-6)
+        for a, b in zip(got, want, strict=True):
+            assert a.mask.shape == (48, 64)
+            np.testing.assert_array_equal(a.mask, b.mask)

@@ -130,3 +130,22 @@ def test_an_unreachable_chat_endpoint_is_503():
     with BackgroundServer(app) as url:
         resp = _post(url, _body())
         assert resp.status_code == 503 and "chat endpoint" in resp.json()["detail"]
+
+
+def test_transformers_backend_served_end_to_end(tmp_path):
+    """A tiny random Qwen2.5-VL checkpoint behind the server: random text is never valid JSON, so the
+    answer is a 200 flagged degraded with uniform scores -- never a 500."""
+    from goalvlm.backends.qwen_vl import QwenVLReasoner
+    from test_qwen_vl_backend import build_tiny_qwen_checkpoint
+
+    checkpoint = build_tiny_qwen_checkpoint(tmp_path / "tiny-qwen")
+    # a dozen new tokens: random weights would otherwise babble the full 256 twice (answer + repair retry)
+    app = reasoner_app_factory()(GoalVLMConfig(), reasoner=QwenVLReasoner(str(checkpoint), "cpu", max_new_tokens=12))
+    rgb = np.random.default_rng(1).integers(0, 256, (60, 100, 3), dtype=np.uint8)
+    request = ReasonRequest(goal="mug", frontiers=[FrontierQuery(2, 1.0, 0.0, ["sink"]), FrontierQuery(5, 3.0, 1.0)],
+                            rgb=rgb)
+    with BackgroundServer(app) as url, ReasonerClient(url, timeout_s=120) as client:
+        wait_ready(url, timeout_s=120)
+        result = client.reason(request)
+    assert result.backend == "transformers" and result.degraded and "malformed" in result.reason
+    assert result.frontier_scores == pytest.approx({2: 0.5, 5: 0.5})
