@@ -22,6 +22,10 @@ SERVICES: dict[str, str] = {
     "detector": "services.detector.app",
     "reasoner": "services.reasoner.app",
     "gateway": "services.gateway.app",
+    "agent": "services.agent.app",
+    "fusion": "services.fusion.app",
+    "sim": "services.sim.app",
+    "mission": "services.mission.app",
 }
 
 

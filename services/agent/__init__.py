@@ -1,0 +1,1 @@
+"""The ``agent`` service of the distributed runtime (see docs/runtime.md)."""

@@ -1,0 +1,336 @@
+"""One robot's agent: the library policy (``policy.NavigationAgent``) on the bus, detector and reasoner
+over HTTP.
+
+Per observation (``agent/<id>/obs``), the three phases of the in-process ``Team`` step:
+
+1. ``perceive``; publish the map update (only the window that changed since the last update, the whole
+   map first and whenever a fusion broker appears, so a restarted broker resynchronises);
+2. the fused view: in lockstep (``fusion_sync``) wait for the broker's fused map of this very step (every
+   contributor's update of this step is in it -- exactly the Team's fused map); otherwise, or when the
+   broker is gone or late, the max of the own map and the last fused map;
+3. every step a frontier request (empty when none is needed); when one is needed wait for the broker's
+   assignment, or -- broker gone or silent -- choose alone with the same ``allocate_team``, holding out the
+   frontiers the other live agents last said they were heading to; then ``act`` and publish the state and
+   the command.
+
+The agent id comes from ``GOALVLM_RUNTIME_AGENT_ID`` or is claimed (the lowest free id among live agents),
+so identical replicas need no per-replica configuration. A new episode id in the task starts a fresh
+policy (a new house); a new subtask of the same episode keeps the maps.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+from goalvlm.bus import (
+    AliveChange,
+    Node,
+    key_all_agents,
+    key_assignment,
+    key_cmd,
+    key_events,
+    key_frontier_utilities,
+    key_fused_map,
+    key_map,
+    key_obs,
+    key_state,
+    key_task,
+)
+from goalvlm.config import GoalVLMConfig
+from goalvlm.geometry import MapFrame
+from goalvlm.messages import AgentState, Assignment, Command, Event, FusedMap, Observation, Task
+from goalvlm.policy import AgentObservation, NavigationAgent, Proposal, allocate_team
+from goalvlm.runtime.exchange import (
+    held_frontiers,
+    map_update,
+    match_assignment,
+    utilities_message,
+    waypoint_cell,
+)
+from goalvlm.runtime.settings import RuntimeSettings
+
+from services.common.bus_service import configure_logging, mark_ready, open_node, serve_diag, stop_on_signals
+
+log = logging.getLogger("goalvlm.agent")
+
+
+class AgentService:
+    def __init__(self, cfg: GoalVLMConfig, rt: RuntimeSettings, node: Node, agent_id: int,
+                 detector: Any = None, reasoner: Any = None, memory_factory: Any = None):
+        self.cfg, self.rt, self.node, self.agent_id = cfg, rt, node, agent_id
+        self.detector, self.reasoner, self.memory_factory = detector, reasoner, memory_factory
+        self.frame = MapFrame.from_config(cfg.mapping)
+        self.res = self.frame.resolution_m
+        self.cond = threading.Condition()
+        self.fused: FusedMap | None = None
+        self.assignments: list[tuple[int, Assignment]] = []  # (arrival number, message), the latest few
+        self.assignment_count = 0
+        self.pending_task: Task | None = None
+        self.others: dict[int, AgentState] = {}
+        self.live_agents: set[int] = set()
+        self.fusion_alive = False
+        self.resync = True
+        self.policy: NavigationAgent | None = None
+        self.task: Task | None = None
+        self.episode_first_seq = 0
+        self.last_sent: np.ndarray | None = None
+        self.last_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.last_seq = 0
+        self.degraded: set[str] = set()
+        self.stats = {"steps": 0, "fusion_timeouts": 0, "broker_allocations": 0, "solo_allocations": 0,
+                      "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0}
+        self.obs_box = None
+
+    # ------------------------------------------------------------------ wiring
+    def start(self) -> None:
+        n, m = self.node, self.node.mission
+        self.obs_box = n.inbox(key_obs(m, self.agent_id), Observation, maxsize=8)
+        n.subscribe(key_fused_map(m), FusedMap, self._on_fused)
+        n.subscribe(key_assignment(m), Assignment, self._on_assignment)
+        n.subscribe(key_task(m), Task, self._on_task)
+        n.subscribe(key_all_agents(m, "state"), AgentState, self._on_state)
+        n.watch_alive(self._on_fusion_alive, service="fusion")
+        n.watch_alive(self._on_agent_alive, service="agent")
+        serve_diag(n, "agent", self.agent_id, self.status)
+        current = n.get_one(key_task(m), Task, timeout_s=1.0)  # joining a mission already under way
+        if current is not None:
+            self._on_task(current, key_task(m))
+
+    def status(self) -> dict[str, Any]:
+        with self.cond:
+            task = None if self.task is None else {"episode_id": self.task.episode_id, "index": self.task.index}
+            return {"agent_id": self.agent_id, "task": task, "fusion_alive": self.fusion_alive, **self.stats}
+
+    def _on_fused(self, msg: FusedMap, key: str) -> None:
+        with self.cond:
+            self.fused = msg
+            self.cond.notify_all()
+
+    def _on_assignment(self, msg: Assignment, key: str) -> None:
+        with self.cond:
+            self.assignment_count += 1
+            self.assignments.append((self.assignment_count, msg))
+            del self.assignments[:-32]
+            self.cond.notify_all()
+
+    def _on_task(self, msg: Task, key: str) -> None:
+        with self.cond:
+            self.pending_task = msg
+            self.cond.notify_all()
+
+    def _on_state(self, msg: AgentState, key: str) -> None:
+        if msg.agent_id != self.agent_id:
+            with self.cond:
+                self.others[msg.agent_id] = msg
+
+    def _on_fusion_alive(self, change: AliveChange) -> None:
+        with self.cond:
+            if change.alive and not self.fusion_alive:
+                self.resync = True  # a (re)started broker knows nothing: send the whole map next
+            self.fusion_alive = change.alive
+            self.cond.notify_all()
+
+    def _on_agent_alive(self, change: AliveChange) -> None:
+        if not change.node_id.isdigit():
+            return
+        aid = int(change.node_id)
+        with self.cond:
+            if change.alive:
+                self.live_agents.add(aid)
+            else:
+                self.live_agents.discard(aid)
+                self.others.pop(aid, None)
+
+    # ------------------------------------------------------------------ task
+    def _take_task(self) -> None:
+        with self.cond:
+            task, self.pending_task = self.pending_task, None
+        if task is None:
+            return
+        if self.task is not None and (task.episode_id, task.index) == (self.task.episode_id, self.task.index):
+            return
+        if self.policy is None or self.task is None or task.episode_id != self.task.episode_id:
+            memory = self.memory_factory() if self.memory_factory is not None else None
+            self.policy = NavigationAgent(self.cfg, self.agent_id, detector=self.detector, reasoner=self.reasoner,
+                                          memory=memory, frame=self.frame, seed=self.cfg.sim.seed)
+            self.last_sent = None
+            self.episode_first_seq = self.last_seq + 1 if self.stats["steps"] else 0
+        self.policy.start_subtask(task.goal_text)
+        self.task = task
+        log.info("subtask %d of %s: %s", task.index, task.episode_id, task.goal_text)
+        self._publish_state(self.last_seq)
+
+    # ------------------------------------------------------------------ step
+    def _fused_view(self, seq: int, own: np.ndarray) -> np.ndarray:
+        deadline = time.monotonic() + self.rt.fusion_wait_s
+        with self.cond:
+            if self.rt.fusion_sync:
+                while self.fusion_alive and not self._fused_of(seq) and time.monotonic() < deadline:
+                    self.cond.wait(timeout=0.05)
+                if self.fusion_alive and not self._fused_of(seq):
+                    self.stats["fusion_timeouts"] += 1
+            fused = self.fused
+        if fused is None or not fused.contributor_seqs or fused.channels.shape != own.shape:
+            return own
+        if min(fused.contributor_seqs.values()) < self.episode_first_seq:
+            return own  # still (partly) the previous house
+        channels = fused.channels.astype(own.dtype, copy=False)
+        if self._fused_of(seq):
+            return channels  # this step's fusion of every contributor, the own update included
+        return np.maximum(own, channels)
+
+    def _fused_of(self, seq: int) -> bool:
+        f = self.fused
+        return (f is not None and f.contributor_seqs.get(self.agent_id, -1) >= seq
+                and min(f.contributor_seqs.values()) >= seq)
+
+    def _await_assignment(self, proposal: Proposal, mark: int):
+        same = 10.0
+        deadline = time.monotonic() + self.rt.assignment_wait_s
+        with self.cond:
+            while self.fusion_alive and time.monotonic() < deadline:
+                for number, a in self.assignments:
+                    entry = a.for_agent(self.agent_id) if number > mark else None
+                    if entry is not None:
+                        pick = match_assignment(proposal, entry, same)
+                        if pick is not None:
+                            return pick
+                mark = self.assignment_count
+                self.cond.wait(timeout=0.05)
+            if self.fusion_alive:
+                self.stats["assignment_timeouts"] += 1
+        return None
+
+    def _choose_alone(self, proposal: Proposal):
+        with self.cond:
+            others = {a: s for a, s in self.others.items() if a in self.live_agents}
+        held = held_frontiers(others, {self.agent_id})
+        radius = self.cfg.coordination.neighbour_radius_m / self.res
+        return allocate_team([proposal], held, "greedy", radius)[0]
+
+    def step(self, obs: Observation) -> Command:
+        p = self.policy
+        seq = obs.seq
+        self.last_seq, self.last_pose = seq, obs.pose
+        p.perceive(AgentObservation(rgb=obs.rgb, depth=obs.depth, pose=obs.pose, intrinsics=obs.camera, step=seq,
+                                    ground_truth=obs.to_ground_truth(), camera_height_m=obs.camera_height_m))
+        grid = p.map.grid
+        with self.cond:
+            full, self.resync = self.last_sent is None or self.resync, False
+        update = map_update(self.agent_id, seq, grid, None if full else self.last_sent, self.res, obs.pose)
+        self.last_sent = grid.copy()
+        size = self.node.publish(key_map(self.node.mission, self.agent_id), update)
+        self.stats["map_bytes"] += size
+        self.stats["last_map_bytes"] = size
+
+        view = self._fused_view(seq, grid)
+        need = p.needs_frontier()
+        proposal = p.propose(view) if need else None
+        with self.cond:
+            mark = self.assignment_count
+        self.node.publish(key_frontier_utilities(self.node.mission, self.agent_id),
+                          utilities_message(self.agent_id, seq, proposal, self.frame, obs.pose))
+        if proposal is not None:
+            if not proposal.frontiers:
+                p.assign(None)
+            else:
+                pick = self._await_assignment(proposal, mark) if self.fusion_alive else None
+                if pick is None:
+                    pick = self._choose_alone(proposal)
+                    self.stats["solo_allocations"] += 1
+                else:
+                    self.stats["broker_allocations"] += 1
+                p.assign(*pick)
+        action = p.act(view)
+        self.stats["steps"] += 1
+        self._publish_state(seq)
+        cmd = Command(agent_id=self.agent_id, seq=seq, action=action)
+        self.node.publish(key_cmd(self.node.mission, self.agent_id), cmd)
+        return cmd
+
+    def _publish_state(self, seq: int) -> None:
+        s = self.policy.state if self.policy is not None else None
+        degraded = {k: True for k in (s.degraded if s else {})}
+        degraded["fusion"] = not self.fusion_alive
+        now_degraded = {k for k, v in degraded.items() if v}
+        for kind, names in (("degraded", now_degraded - self.degraded), ("recovered", self.degraded - now_degraded)):
+            for name in sorted(names):
+                self.node.publish(key_events(self.node.mission), Event(
+                    kind=kind, source=f"agent/{self.agent_id}", payload={"component": name, "seq": seq}))
+        self.degraded = now_degraded
+        msg = AgentState(
+            agent_id=self.agent_id, seq=seq, pose=self.last_pose, mode=str(s.mode) if s else "idle",
+            goal_text=self.task.goal_text if self.task else None,
+            episode_id=self.task.episode_id if self.task else None,
+            subtask_index=self.task.index if self.task else None,
+            frontier_id=s.frontier_id if s else None,
+            waypoint=waypoint_cell(self.frame, s.frontier_world) if s else None,
+            degraded=degraded, why=s.why if s else "no task")
+        self.node.publish(key_state(self.node.mission, self.agent_id), msg)
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            self._take_task()
+            item = self.obs_box.get_with_key(0.1)
+            if item is None:
+                continue
+            self._take_task()
+            _, obs = item
+            if obs.agent_id != self.agent_id:
+                continue
+            if self.policy is None:
+                log.warning("observation %d before any task: not answered", obs.seq)
+                continue
+            try:
+                self.step(obs)
+            except Exception:  # one bad step must not take the robot off the bus; the sim times it out
+                log.exception("step %d failed", obs.seq)
+
+
+def make_clients(cfg: GoalVLMConfig, rt: RuntimeSettings) -> tuple[Any, Any]:
+    from goalvlm.clients import DetectorClient, ReasonerClient
+
+    detector = DetectorClient(cfg.detector.url, timeout_s=cfg.detector.timeout_s,
+                              image_format=rt.detector_image_format)
+    reasoner = None
+    if cfg.policy.name == "goalvlm" and cfg.policy.use_reasoning:
+        reasoner = ReasonerClient(cfg.reasoner.url, timeout_s=cfg.reasoner.timeout_s)
+    return detector, reasoner
+
+
+def memory_factory(cfg: GoalVLMConfig):
+    if not cfg.policy.use_memory:
+        return None
+    from goalvlm.memory import ObjectMemory
+    from goalvlm.text import get_text_encoder
+
+    encoder = get_text_encoder()
+    return lambda: ObjectMemory(encoder, match_threshold=cfg.policy.memory_match_threshold)
+
+
+def run(cfg: GoalVLMConfig, host: str | None = None, port: int | None = None, log_level: str = "info") -> int:
+    configure_logging(log_level, "agent")
+    rt = RuntimeSettings()
+    stop = stop_on_signals()
+    node = open_node(cfg, "agent", "unclaimed" if rt.agent_id is None else rt.agent_id)
+    try:
+        if rt.agent_id is None:
+            agent_id = node.claim_lowest_free_id("agent")
+        else:
+            agent_id = rt.agent_id
+            node.declare_alive("agent", agent_id)
+        node.node_id = str(agent_id)
+        detector, reasoner = make_clients(cfg, rt)
+        service = AgentService(cfg, rt, node, agent_id, detector, reasoner, memory_factory(cfg))
+        service.start()
+        mark_ready(rt)
+        log.info("agent %d up (mission %s)", agent_id, node.mission)
+        service.run(stop)
+    finally:
+        node.close()
+    return 0

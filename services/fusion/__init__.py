@@ -1,0 +1,1 @@
+"""The ``fusion`` service of the distributed runtime (see docs/runtime.md)."""

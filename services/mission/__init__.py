@@ -1,0 +1,1 @@
+"""The ``mission`` service of the distributed runtime (see docs/runtime.md)."""

@@ -1,0 +1,1 @@
+"""The ``sim`` service of the distributed runtime (see docs/runtime.md)."""

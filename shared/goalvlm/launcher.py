@@ -1,0 +1,333 @@
+"""``goalvlm run``: the whole ground station as local processes on loopback, one command.
+
+Starts the detector and reasoner servers (HTTP on free 127.0.0.1 ports), the fusion broker, the sim, N
+agents and the mission (Zenoh peers, multicast scouting off: every service connects to the launcher's own
+listening peer on a free 127.0.0.1 port and gossip links them directly), shows progress from the events
+and sim reports, prints SR / SPL / DTG, and leaves the run folder of the mission
+(``--out``: metrics JSON, per-subtask CSV, a picture per episode).
+
+Every child runs in its own process group and is asked to die with the launcher (``PR_SET_PDEATHSIG``);
+on completion, on Ctrl-C or when a service the run needs dies, every group gets SIGTERM, then SIGKILL
+after a grace period: no orphans. Logs of the children go to ``<out>/logs/<service>.log``.
+
+``LocalStation`` is the same machinery as a library, for tests and benchmarks (start, kill and restart
+single services).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Service:
+    name: str  # e.g. "agent-1"
+    kind: str  # detector | reasoner | fusion | sim | mission | agent
+    popen: subprocess.Popen
+    log_path: Path
+    ready_file: Path | None = None
+    url: str | None = None
+
+    @property
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def log_tail(self, lines: int = 30) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class LocalStation:
+    """A set of service processes sharing one mission on loopback."""
+
+    mission: str
+    log_dir: Path
+    env: dict[str, str] = field(default_factory=dict)  # GOALVLM_* settings for every child
+    python: str = sys.executable
+    config_file: str | None = None
+    log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        from goalvlm.bus import Node, free_tcp_endpoint
+
+        self.log_dir = Path(self.log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.endpoint = free_tcp_endpoint()
+        self.hub = Node.open(self.mission, "launcher", 0, listen=[self.endpoint])
+        self.services: dict[str, Service] = {}
+        self._counter = 0
+        self.detector_port = free_port()
+        self.reasoner_port = free_port()
+
+    def child_env(self, extra: dict[str, str] | None = None) -> dict[str, str]:
+        env = dict(os.environ)  # the user's GOALVLM_* settings reach every service
+        # the first request to a server pays for its warm-up (text embeddings of the prompts): do not count
+        # that as an outage, it would make the first step depend on timing
+        env.setdefault("GOALVLM_DETECTOR__TIMEOUT_S", "20")
+        env.setdefault("GOALVLM_REASONER__TIMEOUT_S", "20")
+        env.update({
+            "GOALVLM_BUS__MISSION": self.mission, "GOALVLM_BUS__MODE": "peer",
+            "GOALVLM_BUS__CONNECT": json.dumps([self.endpoint]), "GOALVLM_BUS__LISTEN": "[]",
+            "GOALVLM_DETECTOR__PORT": str(self.detector_port), "GOALVLM_REASONER__PORT": str(self.reasoner_port),
+            "GOALVLM_DETECTOR__URL": f"http://127.0.0.1:{self.detector_port}",
+            "GOALVLM_REASONER__URL": f"http://127.0.0.1:{self.reasoner_port}",
+            "GOALVLM_DETECTOR__HOST": "127.0.0.1", "GOALVLM_REASONER__HOST": "127.0.0.1",
+            "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
+            "PYTHONUNBUFFERED": "1",
+        })
+        env.update(self.env)
+        env.update(extra or {})
+        return env
+
+    def start(self, kind: str, name: str | None = None, env: dict[str, str] | None = None) -> Service:
+        name = name or kind
+        if name in self.services and self.services[name].alive:
+            raise RuntimeError(f"{name} is already running")
+        self._counter += 1
+        ready = self.log_dir / f".ready-{name}-{self._counter}"
+        extra = dict(env or {})
+        if kind not in ("detector", "reasoner"):
+            extra["GOALVLM_RUNTIME_READY_FILE"] = str(ready)
+        cmd = [self.python, "-m", "goalvlm.cli", "serve", kind, "--log-level", self.log_level]
+        if self.config_file:
+            cmd += ["--config", self.config_file]
+        log_path = self.log_dir / f"{name}.log"
+        with log_path.open("ab") as log:
+            popen = subprocess.Popen(cmd, cwd=REPO_ROOT, env=self.child_env(extra), stdout=log,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
+        url = None
+        if kind == "detector":
+            url = f"http://127.0.0.1:{self.detector_port}"
+        elif kind == "reasoner":
+            url = f"http://127.0.0.1:{self.reasoner_port}"
+        svc = Service(name, kind, popen, log_path, None if url else ready, url)
+        self.services[name] = svc
+        return svc
+
+    def wait_ready(self, svc: Service, timeout_s: float = 120.0) -> None:
+        import httpx
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if not svc.alive:
+                raise RuntimeError(f"{svc.name} exited with {svc.popen.returncode}:\n{svc.log_tail()}")
+            if svc.url is not None:
+                with contextlib.suppress(httpx.HTTPError):
+                    if httpx.get(svc.url + "/ready", timeout=1.0, trust_env=False).status_code == 200:
+                        return
+            elif svc.ready_file is not None and svc.ready_file.exists():
+                return
+            time.sleep(0.05)
+        raise TimeoutError(f"{svc.name} not ready after {timeout_s} s:\n{svc.log_tail()}")
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        svc = self.services[name]
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(svc.popen.pid, sig)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            svc.popen.wait(timeout=10)
+
+    def stop(self, name: str, grace_s: float = 5.0) -> int | None:
+        svc = self.services[name]
+        if svc.alive:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(svc.popen.pid, signal.SIGTERM)
+            try:
+                svc.popen.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(svc.popen.pid, signal.SIGKILL)
+                svc.popen.wait(timeout=10)
+        # anything left in the group (a child of the service) goes too
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(svc.popen.pid, signal.SIGKILL)
+        return svc.popen.returncode
+
+    def close(self, grace_s: float = 5.0) -> None:
+        for name in reversed(list(self.services)):
+            self.stop(name, grace_s)
+        self.hub.close()
+
+    def __enter__(self) -> LocalStation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Progress:
+    """One line per subtask (and a step counter) from the mission's events and the sim's reports."""
+
+    def __init__(self, station: LocalStation, stream: Any = sys.stdout):
+        from goalvlm.bus import key_events, key_sim_report
+        from goalvlm.messages import Event, SimReport
+
+        self.stream = stream
+        self.last_step_print = 0.0
+        self.done = threading.Event()
+        self.final: dict[str, Any] = {}
+        station.hub.subscribe(key_events(station.mission), Event, self._on_event)
+        station.hub.subscribe(key_sim_report(station.mission), SimReport, self._on_report)
+
+    def _print(self, text: str) -> None:
+        print(text, file=self.stream, flush=True)
+
+    def _on_event(self, ev: Any, key: str) -> None:
+        p = ev.payload
+        if ev.kind == "episode_start":
+            self._print(f"episode {p.get('episode_id')}: {p.get('subtasks')} subtasks, {p.get('agents')} agents")
+        elif ev.kind == "subtask_start":
+            self._print(f"  subtask {int(p.get('subtask', 0)) + 1}: find '{p.get('goal')}'")
+        elif ev.kind in ("subtask_success", "subtask_failure"):
+            ok = "success" if ev.kind == "subtask_success" else "failure"
+            dtg = p.get("dtg")
+            self._print(f"    -> {ok} after {p.get('steps')} steps (SPL {float(p.get('spl') or 0):.2f}, "
+                        f"DTG {'n/a' if dtg is None else f'{float(dtg):.2f} m'})")
+        elif ev.kind in ("degraded", "recovered", "fault"):
+            self._print(f"    [{ev.source}] {ev.kind}: {p}")
+        elif ev.kind == "info" and p.get("run_complete"):
+            self.final = dict(p)
+            self.done.set()
+
+    def _on_report(self, r: Any, key: str) -> None:
+        now = time.monotonic()
+        if r.status == "step" and now - self.last_step_print > 5.0:
+            self.last_step_print = now
+            self._print(f"    step {r.step} (agents live: {r.live_agents})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="goalvlm run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--agents", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--first-index", type=int, default=0)
+    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument("--seed", type=int, default=None, help="episode sampling seed (default: the split's)")
+    p.add_argument("--house", default="default", choices=["default", "small"])
+    p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: the config's, 500)")
+    p.add_argument("--max-subtasks", type=int, default=None, help="play only the first K subtasks of each episode")
+    p.add_argument("--policy", default=None, choices=["goalvlm", "nearest-frontier", "random"])
+    p.add_argument("--no-memory", action="store_true", help="agents without the object memory (faster start)")
+    p.add_argument("--out", default=None, help="run folder (default runs/run-<time>)")
+    p.add_argument("--config", default=None, help="YAML config for every service")
+    p.add_argument("--mission", default=None, help="Zenoh mission name (default: unique per run)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--timeout", type=float, default=None, help="abort the run after this many seconds")
+    return p
+
+
+def station_env(args: argparse.Namespace, out: Path) -> dict[str, str]:
+    env = {"GOALVLM_SIM__NUM_AGENTS": str(args.agents), "GOALVLM_RUNTIME_EPISODES": str(args.episodes),
+           "GOALVLM_RUNTIME_FIRST_INDEX": str(args.first_index), "GOALVLM_RUNTIME_SPLIT": args.split,
+           "GOALVLM_RUNTIME_HOUSE": args.house, "GOALVLM_RUNTIME_OUT": str(out)}
+    if args.seed is not None:
+        env["GOALVLM_RUNTIME_SEED"] = str(args.seed)
+    if args.step_budget:
+        env["GOALVLM_POLICY__STEP_BUDGET"] = str(args.step_budget)
+    if args.max_subtasks:
+        env["GOALVLM_RUNTIME_MAX_SUBTASKS"] = str(args.max_subtasks)
+    if args.policy:
+        env["GOALVLM_POLICY__NAME"] = args.policy
+    if args.no_memory:
+        env["GOALVLM_POLICY__USE_MEMORY"] = "false"
+    return env
+
+
+def start_station(station: LocalStation, num_agents: int, timeout_s: float = 180.0) -> None:
+    """Model servers, fusion, sim, agents, in dependency order; each waited for."""
+    servers = [station.start("detector"), station.start("reasoner")]
+    bus = [station.start("fusion"), station.start("sim")]
+    agents = [station.start("agent", f"agent-{i}", {"GOALVLM_RUNTIME_AGENT_ID": str(i)}) for i in range(num_agents)]
+    for svc in servers + bus + agents:
+        station.wait_ready(svc, timeout_s)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.agents < 1 or args.episodes < 1:
+        print("goalvlm run: --agents and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    mission = args.mission or f"run{os.getpid()}"
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    station = LocalStation(mission, out / "logs", station_env(args, out),
+                           config_file=args.config, log_level=args.log_level)
+    rc = 1
+    try:
+        progress = Progress(station)
+        print(f"goalvlm run: starting {args.agents} agents + detector, reasoner, fusion, sim, mission "
+              f"(mission {mission!r}, logs in {out / 'logs'})", flush=True)
+        start_station(station, args.agents)
+        mission_svc = station.start("mission")
+        deadline = None if args.timeout is None else time.monotonic() + args.timeout
+        while mission_svc.alive:
+            for name in ("sim", "detector", "reasoner"):
+                if not station.services[name].alive:
+                    print(f"goalvlm run: {name} died:\n{station.services[name].log_tail()}", file=sys.stderr)
+                    return 1
+            if deadline is not None and time.monotonic() > deadline:
+                print(f"goalvlm run: timed out after {args.timeout} s", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+        rc = mission_svc.popen.returncode
+        if rc != 0:
+            print(f"goalvlm run: the mission failed ({rc}):\n{mission_svc.log_tail()}", file=sys.stderr)
+            return rc
+        results = json.loads((out / "results.json").read_text())
+        m = results["metrics"]
+        dtg = "n/a" if m["DTG"] is None else f"{m['DTG']:.2f} m"
+        print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {dtg}  ({m['subtasks']} subtasks, {m['episodes']} "
+              f"episodes) -> {out}", flush=True)
+        del progress
+        return 0
+    except KeyboardInterrupt:
+        print("goalvlm run: interrupted, shutting down", file=sys.stderr, flush=True)
+        rc = 130
+        return rc
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"goalvlm run: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        with contextlib.suppress(KeyboardInterrupt):
+            station.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

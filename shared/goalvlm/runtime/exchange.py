@@ -1,0 +1,117 @@
+"""Conversions between the policy's objects and the bus messages of the distributed runtime (pure).
+
+* map updates: every step an agent sends the bounding window of what changed since its previous update
+  (an empty window when nothing did, so the broker still learns the agent's step), the whole map first
+  and after a broker restart;
+* frontiers: the broker reconstructs ``Frontier`` objects from ``FrontierUtility`` rows so it can run the
+  same ``policy.allocate_team`` as the in-process ``Team``; agents map an assignment back to one of their
+  own proposed frontiers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from goalvlm.frontiers import Frontier
+from goalvlm.geometry import MapFrame
+from goalvlm.mapping import NUM_BASE_CHANNELS
+from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, FrontierUtility, MapUpdate, Pose2D
+from goalvlm.policy import Proposal
+
+BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
+
+
+def channel_names(num_channels: int) -> list[str]:
+    extra = max(0, num_channels - NUM_BASE_CHANNELS)
+    return BASE_CHANNEL_NAMES[:num_channels] + [f"semantic_{k}" for k in range(extra)]
+
+
+def map_update(agent_id: int, seq: int, current: np.ndarray, previous: np.ndarray | None, resolution_m: float,
+               pose: Pose2D | None = None) -> MapUpdate:
+    """The update from ``previous`` to ``current`` (``None``: the whole map); an empty window when equal."""
+    names = channel_names(current.shape[0])
+    update = MapUpdate.from_maps(agent_id, seq, current, previous, names, resolution_m, pose=pose)
+    if update is not None:
+        return update
+    rows, cols = current.shape[1:]
+    return MapUpdate(agent_id=agent_id, seq=seq, map_shape=(rows, cols), resolution_m=resolution_m,
+                     channel_names=names, window=(0, 0, 0, 0), channels=current[:, :0, :0], pose=pose)
+
+
+def apply_update(maps: dict[int, np.ndarray], update: MapUpdate) -> np.ndarray:
+    """Write ``update`` into the broker's copy of that agent's map (a fresh zero map when it has none, or
+    when the shape changed) and return it."""
+    shape = (len(update.channel_names), *update.map_shape)
+    target = maps.get(update.agent_id)
+    if target is None or target.shape != shape or update.full:
+        target = np.zeros(shape, dtype=update.channels.dtype)
+        maps[update.agent_id] = target
+    update.apply_to(target)
+    return target
+
+
+def frontier_from_utility(row: FrontierUtility) -> Frontier:
+    """A ``Frontier`` good enough for allocation (which only compares waypoints)."""
+    r, c = int(row.waypoint[0]), int(row.waypoint[1])
+    return Frontier(frontier_id=int(row.frontier_id), cells=np.array([[r, c]], dtype=np.int64), size=1,
+                    centroid=(float(r), float(c)), waypoint=(r, c), distance_m=math.nan, priority=0.0)
+
+
+def proposal_from_message(msg: FrontierUtilities) -> Proposal:
+    frontiers = [frontier_from_utility(f) for f in msg.frontiers]
+    return Proposal(msg.agent_id, frontiers, np.array([f.utility for f in msg.frontiers], dtype=np.float64))
+
+
+def utilities_message(agent_id: int, seq: int, proposal: Proposal | None, frame: MapFrame,
+                      pose: Pose2D | None) -> FrontierUtilities:
+    """The agent's request for this step; ``proposal=None`` (or no frontier) says it needs none."""
+    rows = []
+    if proposal is not None:
+        for f, u in zip(proposal.frontiers, proposal.utilities, strict=True):
+            x, y = frame.cell_to_world(*f.waypoint)
+            waypoint = (int(f.waypoint[0]), int(f.waypoint[1]))
+            rows.append(FrontierUtility(frontier_id=int(f.frontier_id), waypoint=waypoint,
+                                        world_xy=(float(x), float(y)), utility=float(np.clip(u, -1e6, 1e6))))
+    return FrontierUtilities(agent_id=agent_id, seq=seq, pose=pose, frontiers=rows)
+
+
+def held_frontiers(states: dict[int, AgentState], exclude: set[int]) -> list[Frontier]:
+    """The frontiers other agents are heading to, from their latest states."""
+    held = []
+    for aid in sorted(states):
+        s = states[aid]
+        if aid in exclude or s.waypoint is None:
+            continue
+        r, c = s.waypoint
+        held.append(Frontier(frontier_id=-1 if s.frontier_id is None else s.frontier_id,
+                             cells=np.array([[r, c]], dtype=np.int64), size=1, centroid=(float(r), float(c)),
+                             waypoint=(int(r), int(c)), distance_m=math.nan, priority=0.0))
+    return held
+
+
+def match_assignment(proposal: Proposal, assigned: AssignedFrontier,
+                     same_frontier_cells: float = 10.0) -> tuple[Frontier, float] | None:
+    """The frontier of ``proposal`` an assignment refers to (the broker may hand out the waypoint of a
+    nearby duplicate proposed by another agent: the agent then heads for that waypoint); ``None`` when the
+    assignment answers another request."""
+    best, best_d, best_u = None, math.inf, 0.0
+    for f, u in zip(proposal.frontiers, proposal.utilities, strict=True):
+        d = math.hypot(f.waypoint[0] - assigned.waypoint[0], f.waypoint[1] - assigned.waypoint[1])
+        if d < best_d:
+            best, best_d, best_u = f, d, float(u)
+    if best is None or best_d > same_frontier_cells:
+        return None
+    utility = best_u if assigned.utility is None else float(assigned.utility)
+    if best_d == 0:
+        return best, utility
+    return dataclasses.replace(best, waypoint=(int(assigned.waypoint[0]), int(assigned.waypoint[1]))), utility
+
+
+def waypoint_cell(frame: MapFrame, world_xy: tuple[float, float] | None) -> tuple[int, int] | None:
+    if world_xy is None:
+        return None
+    r, c = frame.world_to_cell(world_xy[0], world_xy[1])
+    return int(r), int(c)
