@@ -310,7 +310,7 @@ _TABLE = [
        {"office": 0.4, "bedroom": 0.2, "living room": 0.1, "dining room": 0.1},
        supports=("desk", "dining table", "coffee table", "bed", "sofa"), colors=("silver", "black", "grey", "white"),
        materials=("metal", "plastic"), tags={"small"}, similar=("computer monitor", "keyboard")),
-    _c("printer", "surface", "solid", (0.4, 0.5), (0.35, 0.45), (0.2, 0.3), {"office": 0.4},
+    _c("printer", "surface", "solid", (0.4, 0.5), (0.35, 0.45), (0.2, 0.3), {"office": 0.5, "bedroom": 0.03},
        supports=("desk", "filing cabinet"), colors=("white", "black", "grey"), materials=("plastic",)),
     _c("filing cabinet", "wall", "solid_top", (0.4, 0.5), (0.5, 0.6), (0.7, 1.3), {"office": 0.5},
        colors=("grey", "silver", "black", "white", "dark green"), materials=("metal",), similar=("dresser",)),
@@ -413,7 +413,8 @@ COMPANIONS: dict[str, list[tuple[str, str, float, tuple[int, int]]]] = {
     "dining table": [("chair", "around", 0.95, (2, 6)), ("plate", "on", 0.3, (1, 3))],
     "kitchen island": [("stool", "front", 0.6, (1, 3))],
     "desk": [("office chair", "front", 0.85, (1, 1)), ("computer monitor", "on", 0.6, (1, 2)),
-             ("keyboard", "on", 0.5, (1, 1)), ("desk lamp", "on", 0.35, (1, 1))],
+             ("keyboard", "on", 0.5, (1, 1)), ("desk lamp", "on", 0.35, (1, 1)), ("printer", "on", 0.15, (1, 1))],
+    "filing cabinet": [("printer", "on", 0.5, (1, 1))],
     "sofa": [("coffee table", "front", 0.75, (1, 1)), ("side table", "beside", 0.4, (1, 1)),
              ("picture", "above", 0.4, (1, 1)), ("cushion", "on", 0.5, (1, 2))],
     "bed": [("nightstand", "beside", 0.85, (1, 2)), ("pillow", "on", 0.9, (1, 2)), ("picture", "above", 0.3, (1, 1))],
@@ -429,7 +430,6 @@ COMPANIONS: dict[str, list[tuple[str, str, float, tuple[int, int]]]] = {
     "storage shelf": [("cardboard box", "on", 0.35, (1, 2)), ("paint can", "on", 0.25, (1, 2))],
     "shoe rack": [("shoes", "on", 0.6, (1, 3))],
     "console table": [("mirror", "above", 0.3, (1, 1)), ("vase", "on", 0.3, (1, 1))],
-    "armchair": [("floor lamp", "beside", 0.2, (1, 1))],
 }
 
 

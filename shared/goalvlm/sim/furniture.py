@@ -386,7 +386,7 @@ def stove(w: float, d: float, h: float):
     for sx in (-1, 1):
         for sy in (-1, 1):
             parts.append(cylinder(sx * w / 4, sy * d / 4, h, h + 0.01, 0.08, METAL))
-    return parts, [_top_support(w, d, h + 0.01, max_h=0.4)]
+    return parts, [_top_support(w, d, h, max_h=0.4)]
 
 
 def appliance_with_window(w: float, d: float, h: float):

@@ -84,6 +84,7 @@ class _Placed:
     anchor: int = 0
     relation: str = ""  # companion relation to the anchor
     flat: bool = False
+    placement: str = ""  # how it was actually placed (a category's "wall" thing may stand on a shelf)
 
 
 def generate_house(seed: int, *, n_rooms: int | None = None, windows: bool = True, furnish: bool = True,
@@ -104,7 +105,7 @@ def generate_house(seed: int, *, n_rooms: int | None = None, windows: bool = Tru
     if not 0.0 <= open_plan_prob <= 1.0 or clutter < 0.0:
         raise ValueError("open_plan_prob must be in [0, 1] and clutter >= 0")
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x484F555345])
-    height = float(wall_height) if wall_height is not None else float(rng.uniform(*WALL_HEIGHT))
+    height = round(float(wall_height) if wall_height is not None else float(rng.uniform(*WALL_HEIGHT)), 4)
     for _ in range(200):
         plan = _plan(rng, n_rooms, max_extent_m, wall_thickness)
         if plan is None:
@@ -494,8 +495,18 @@ class _HouseBuilder:
             h = min(d.height - 0.03, 2.02)
             parts, _ = fu.build_object(cat.shape, w, 0.045, h)
             parts = fu.transform_parts(parts, _SIDE_TURNS[side], self._wall_center(side, face, u, 0.045, 0.0))
+            lo = np.min([p.lo for p in parts], axis=0)
+            hi = np.max([p.hi for p in parts], axis=0)
+            if any(self._in_doorway(lo, hi, other) for other in self.doors if other is not d):
+                continue
             color, material = self._attrs(cat)
             self._register(cat, parts, room, color, material, "medium", side=side, turns=_SIDE_TURNS[side])
+
+    @staticmethod
+    def _in_doorway(lo, hi, d: Door, depth: float = 0.7) -> bool:
+        half = np.array([d.width / 2 + 0.1, depth]) if d.axis == "x" else np.array([depth, d.width / 2 + 0.1])
+        a, b = np.array(d.center) - half, np.array(d.center) + half
+        return bool(np.all(lo[:2] < b) and np.all(a < hi[:2]))
 
     def room(self, room_id: int) -> Room:
         return self.rooms[room_id - 1]
@@ -525,21 +536,22 @@ class _HouseBuilder:
                 if kind == "window" or (kind != "glass door" and z0 > 0.0):
                     continue
                 a, b = max(a, lo), min(b, hi)
-                if kind == "open":
-                    depth_in = 0.9
-                    span = (a, b)
-                else:
-                    depth_in = None
-                    span = (a - 0.15, b + 0.15)
                 u = (a + b) / 2.0
+                # Door: its own width (+15 cm each side) straight in; open gap: a strip along it, then a 1 m
+                # lane from its middle. Both then run along the room's centre line to the centre.
+                span = (a - 0.15, b + 0.15) if kind != "open" else (u - half, u + half)
                 if side in ("S", "N"):
-                    end = cy if depth_in is None else (face + depth_in if side == "S" else face - depth_in)
-                    out.append((span[0], min(face, end) - 0.01, span[1], max(face, end) + 0.01))
-                    out.append((min(u, cx) - half, end - half, max(u, cx) + half, end + half))
+                    out.append((span[0], min(face, cy) - 0.01, span[1], max(face, cy) + 0.01))
+                    out.append((min(u, cx) - half, cy - half, max(u, cx) + half, cy + half))
+                    if kind == "open":
+                        out.append((a, min(face, face + (0.9 if side == "S" else -0.9)), b,
+                                    max(face, face + (0.9 if side == "S" else -0.9))))
                 else:
-                    end = cx if depth_in is None else (face + depth_in if side == "W" else face - depth_in)
-                    out.append((min(face, end) - 0.01, span[0], max(face, end) + 0.01, span[1]))
-                    out.append((end - half, min(u, cy) - half, end + half, max(u, cy) + half))
+                    out.append((min(face, cx) - 0.01, span[0], max(face, cx) + 0.01, span[1]))
+                    out.append((cx - half, min(u, cy) - half, cx + half, max(u, cy) + half))
+                    if kind == "open":
+                        out.append((min(face, face + (0.9 if side == "W" else -0.9)), a,
+                                    max(face, face + (0.9 if side == "W" else -0.9)), b))
         return out
 
     def _fits(self, room: Room, lo, hi, placement: str, keepouts, ignore: int = 0, flat: bool = False) -> bool:
@@ -547,7 +559,7 @@ class _HouseBuilder:
         eps = 1e-6
         if lo[0] < ix0 - eps or lo[1] < iy0 - eps or hi[0] > ix1 + eps or hi[1] > iy1 + eps:
             return False
-        if hi[2] > self.height - 0.05:
+        if hi[2] > self.height + (1e-6 if placement == "ceiling" else -0.05):
             return False
         on_floor = placement in ("floor", "wall", "corner")
         if on_floor and not flat:
@@ -592,6 +604,10 @@ class _HouseBuilder:
         rng = self.rng
         w, d, h, size = dims if dims is not None else self._size(cat)
         parts0, supports0 = fu.build_object(cat.shape, w, d, h)
+        base = min(float(p.lo[2]) for p in parts0)  # stand exactly on the floor / the supporting top
+        if base != 0.0:
+            parts0 = fu.transform_parts(parts0, 0, (0.0, 0.0, -base))
+            supports0 = [(*s_[:4], s_[4] - base, *s_[5:]) for s_ in supports0]
         ix0, iy0, ix1, iy1 = self.interior(room)
         flat = cat.placement == "floor" and h < 0.03
         for _ in range(tries if anchor is None or relation == "on" else 4):
@@ -642,7 +658,7 @@ class _HouseBuilder:
                 if res is None:
                     return None
                 center, turns, side = res
-                placement = "floor"
+                placement = "floor" if side is None else "wall"
             elif cat.placement in ("wall", "corner"):
                 side = "SNWE"[int(rng.integers(0, 4))]
                 face, lo_a, hi_a, _ = self.side_info(room, side)
@@ -667,6 +683,12 @@ class _HouseBuilder:
             parts = fu.transform_parts(parts0, turns, center)
             lo = np.min([p.lo for p in parts], axis=0)
             hi = np.max([p.hi for p in parts], axis=0)
+            if side is not None and placement in ("wall", "corner", "wall_mounted"):
+                # Round things are narrower than their nominal depth: push the back flush to the wall.
+                shift = self._flush_shift(room, side, lo, hi, 0.002 if placement == "wall_mounted" else 0.01)
+                parts = fu.transform_parts(parts, 0, shift)
+                lo, hi = lo + shift, hi + shift
+                center = tuple(np.asarray(center) + shift)
             footprint = 0.0 if flat or placement not in ("floor", "wall", "corner") else (hi[0] - lo[0]) * (
                 hi[1] - lo[1])
             if footprint > budget[0]:
@@ -678,8 +700,21 @@ class _HouseBuilder:
             color, material = self._attrs(cat)
             return self._register(cat, parts, room, color, material, size, turns=turns, side=side,
                                   supports=supports, on=on, anchor=anchor.iid if anchor is not None else 0,
-                                  relation=relation, flat=flat)
+                                  relation=relation, flat=flat, placement=placement)
         return None
+
+    def _flush_shift(self, room: Room, side: str, lo, hi, gap: float) -> np.ndarray:
+        face = self.side_info(room, side)[0]
+        shift = np.zeros(3)
+        if side == "S":
+            shift[1] = face + gap - lo[1]
+        elif side == "N":
+            shift[1] = face - gap - hi[1]
+        elif side == "W":
+            shift[0] = face + gap - lo[0]
+        else:
+            shift[0] = face - gap - hi[0]
+        return shift
 
     @staticmethod
     def _support_world(s, turns: int, center) -> tuple:
@@ -833,7 +868,7 @@ class _HouseBuilder:
             b.add_parts(p.parts, iid, rgb)
             room = self.room(p.room_id)
             attrs = {"color": p.color, "color_rgb": ",".join(str(c) for c in rgb), "material": p.material,
-                     "size": p.size, "placement": p.cat.placement}
+                     "size": p.size, "placement": p.placement or p.cat.placement}
             if p.on:
                 attrs["on"] = self.placed[p.on].cat.name
             desc, unique = descriptions[iid]
