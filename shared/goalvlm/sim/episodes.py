@@ -199,11 +199,12 @@ def scene_seed(split: str, index: int) -> int:
 def _reachable_targets(scene, nav: NavigationGrid, component: int, radius: float) -> dict[int, int]:
     """instance id -> number of success-region cells in ``component`` (only instances with some)."""
     out = {}
+    in_component = nav.components == component
     for iid in sorted(scene.instances):
         if scene.instances[iid].category in NON_TARGET_CATEGORIES:
             continue
         region = nav.success_region([iid], radius)
-        n = int(np.count_nonzero(region & (nav.components == component)))
+        n = int(np.count_nonzero(region & in_component))
         if n:
             out[iid] = n
     return out

@@ -180,22 +180,38 @@ class NavigationGrid:
         idx = [self._instance_faces[int(i)] for i in instance_ids if int(i) in self._instance_faces]
         return np.concatenate(idx) if idx else np.zeros(0, np.int64)
 
-    def instance_footprint(self, instance_ids: Iterable[int]) -> np.ndarray:
-        """Cells under the horizontal projection of the instances' surfaces (thin things get their edges)."""
-        n = self.frame.size_cells
-        canvas = np.zeros((n, n), np.uint8)
+    def _footprint_window(self, instance_ids: Iterable[int], pad: int) -> tuple[int, int, np.ndarray] | None:
+        """The instances' footprint rasterised into a window of the grid padded by ``pad`` cells:
+        ``(row0, col0, mask)``, or ``None`` when they have no faces."""
         faces = self._faces_of(instance_ids)
         if len(faces) == 0:
-            return canvas.astype(bool)
-        shift = 4
-        scale = (1 << shift) / self.resolution
+            return None
         tri = self._triangles[faces][:, :, :2]
-        px = (tri[..., 0] - self.frame.ox) * scale - (0.5 * (1 << shift))
-        py = (tri[..., 1] - self.frame.oy) * scale - (0.5 * (1 << shift))
+        n, res = self.frame.size_cells, self.resolution
+        r0 = max(int(math.floor((tri[..., 1].min() - self.frame.oy) / res)) - pad, 0)
+        r1 = min(int(math.floor((tri[..., 1].max() - self.frame.oy) / res)) + pad + 1, n)
+        c0 = max(int(math.floor((tri[..., 0].min() - self.frame.ox) / res)) - pad, 0)
+        c1 = min(int(math.floor((tri[..., 0].max() - self.frame.ox) / res)) + pad + 1, n)
+        canvas = np.zeros((max(r1 - r0, 0), max(c1 - c0, 0)), np.uint8)
+        if canvas.size == 0:
+            return None
+        shift = 4  # sub-cell precision of cv2 drawing; cv2 puts pixel centres on integers
+        scale = (1 << shift) / res
+        px = (tri[..., 0] - self.frame.ox - c0 * res) * scale - (0.5 * (1 << shift))
+        py = (tri[..., 1] - self.frame.oy - r0 * res) * scale - (0.5 * (1 << shift))
         polys = list(np.round(np.stack([px, py], axis=-1)).astype(np.int32))
         cv2.fillPoly(canvas, polys, color=1, lineType=cv2.LINE_8, shift=shift)
         cv2.polylines(canvas, polys, isClosed=True, color=1, thickness=1, lineType=cv2.LINE_8, shift=shift)
-        return canvas.astype(bool)
+        return r0, c0, canvas.astype(bool)
+
+    def instance_footprint(self, instance_ids: Iterable[int]) -> np.ndarray:
+        """Cells under the horizontal projection of the instances' surfaces (thin things get their edges)."""
+        out = np.zeros(self.shape, bool)
+        win = self._footprint_window(instance_ids, pad=0)
+        if win is not None:
+            r0, c0, mask = win
+            out[r0:r0 + mask.shape[0], c0:c0 + mask.shape[1]] = mask
+        return out
 
     def success_region(self, instance_ids: Iterable[int], radius: float = 1.0) -> np.ndarray:
         """Navigable cells within ``radius`` (horizontal) of the nearest surface point of any instance."""
@@ -205,20 +221,14 @@ class NavigationGrid:
         if cached is not None:
             self._cache.move_to_end(key)
             return cached
-        footprint = self.instance_footprint(ids)
-        if not footprint.any():
-            region = np.zeros(self.shape, bool)
-        else:
-            # EDT only in a window around the footprint: distances beyond radius do not matter
-            rows, cols = np.nonzero(footprint)
-            pad = int(math.ceil(radius / self.resolution)) + 2
-            n = self.frame.size_cells
-            r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, n)
-            c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, n)
-            dist = ndimage.distance_transform_edt(~footprint[r0:r1, c0:c1]) * self.resolution
-            region = np.zeros(self.shape, bool)
-            region[r0:r1, c0:c1] = dist <= radius + 1e-9
-            region &= self.navigable
+        region = np.zeros(self.shape, bool)
+        # EDT only in a window around the footprint: distances beyond the radius do not matter
+        win = self._footprint_window(ids, pad=int(math.ceil(radius / self.resolution)) + 2)
+        if win is not None and win[2].any():
+            r0, c0, mask = win
+            h, w = mask.shape
+            dist = ndimage.distance_transform_edt(~mask) * self.resolution
+            region[r0:r0 + h, c0:c0 + w] = (dist <= radius + 1e-9) & self.navigable[r0:r0 + h, c0:c0 + w]
         self._remember(key, region)
         return region
 
