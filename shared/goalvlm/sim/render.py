@@ -12,8 +12,13 @@ Image conventions:
   nothing (out of a window, past ``max_range_m``) -- the same "invalid" value real sensors use.
 * ``instance_ids``: ``0`` = structure (walls, floors, ceilings) or nothing hit; ``> 0`` = the scene's
   object instances; ``< 0`` = other agents: agent ``k`` is ``agent_instance_id(k) = -(k + 1)``.
-* ``rgb``: the face colour, Lambert-shaded by one fixed light plus ambient, times a procedural value
-  noise of the world position so surfaces have texture (which a detector and a captioner need).
+* ``rgb``: the face colour, Lambert-shaded (half-Lambert, so no orientation goes black) by one fixed
+  light plus ambient, times a two-octave value noise of the world position so surfaces have texture
+  (which a detector and a captioner need). Rays leaving the house see a pale sky.
+* mirrors and glass (``face_material`` 1 and 2) behave as they do for a real RGB-D sensor: a mirror
+  shows the reflected room and ranges it at the folded path length (the virtual image behind the wall),
+  glass is mostly see-through in colour and fully in depth; the instance id stays the mirror's / pane's.
+  These are the cases the goal projector's wall check exists for.
 
 Other agents are vertical cylinders intersected analytically in numpy and composed by nearest depth, so
 the Embree scene is built once per scene and never rebuilt per frame.
