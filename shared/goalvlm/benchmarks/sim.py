@@ -1,5 +1,6 @@
 """Embedded world: frames per second of the Embree renderer (issue floors: 160 x 120 >= 150, 360 x 640 >= 15
-on one core), world step and episode generation times.
+on one core; ``render_*_fps`` from the process's CPU time, ``render_*_wall_fps`` from the wall clock),
+world step and episode generation times.
 
 Renders a generated house (``goalvlm.sim.house``) from poses spread over its navigable area, with one
 other agent in the world; falls back to the box-room test scene if the house generator is unavailable
@@ -40,17 +41,20 @@ def _poses(nav: NavigationGrid, n: int, seed: int = 0) -> list[tuple[float, floa
     return [(*nav.random_navigable_point(rng, comp), float(rng.uniform(-math.pi, math.pi))) for _ in range(n)]
 
 
-def _fps(renderer: Renderer, poses, other: OtherAgent, repeats: int) -> float:
-    """Frames per second from the median frame time (the machine may be shared: the median is what one
-    uncontended core sustains, the mean would charge other processes' bursts to the renderer)."""
+def _fps(renderer: Renderer, poses, other: OtherAgent, repeats: int) -> tuple[float, float]:
+    """Frames per second of one core, ``(from CPU time, from wall time)``.
+
+    The floors are per core. ``goalvlm bench`` pins the process to one core, but on a shared machine the
+    wall clock also counts the time other processes held that core; the CPU time this process spent is
+    what one core actually needs per frame, so it is the primary figure and the wall-clock one is reported
+    beside it."""
     for p in poses[:3]:
         renderer.render(p, 1.31, other_agents=[other])
-    times = []
+    w0, c0 = time.perf_counter(), time.process_time()
     for k in range(repeats):
-        t0 = time.perf_counter()
         renderer.render(poses[k % len(poses)], 1.31, other_agents=[other])
-        times.append(time.perf_counter() - t0)
-    return 1.0 / float(np.median(times))
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    return repeats / max(cpu, 1e-9), repeats / wall
 
 
 def bench_render() -> dict[str, float]:
@@ -62,9 +66,13 @@ def bench_render() -> dict[str, float]:
     small = CameraIntrinsics.from_config(cam)
     full = CameraIntrinsics.from_sensor(cam.sensor_width, cam.sensor_height, cam.sensor_width, cam.sensor_height,
                                         cam.hfov_deg)
+    small_cpu, small_wall = _fps(Renderer(scene, small), poses, other, 200)
+    full_cpu, full_wall = _fps(Renderer(scene, full), poses, other, 30)
     return {
-        "render_160x120_fps": round(_fps(Renderer(scene, small), poses, other, 200), 1),
-        "render_360x640_fps": round(_fps(Renderer(scene, full), poses, other, 30), 2),
+        "render_160x120_fps": round(small_cpu, 1),
+        "render_360x640_fps": round(full_cpu, 2),
+        "render_160x120_wall_fps": round(small_wall, 1),
+        "render_360x640_wall_fps": round(full_wall, 2),
         "render_scene_faces": float(len(scene.mesh.faces)),
         "render_scene_is_house": float(is_house),
     }
