@@ -141,6 +141,8 @@ def test_generate_split_and_world_frames_are_deterministic(episodes, scenes):
         scene = generate_house(ep.scene["seed"])
         world = World(scene, GoalVLMConfig(), num_agents=ep.num_agents, start_poses=ep.start_poses)
         frames.append(world.observe(0))
+    via_episode = ep.make_world(GoalVLMConfig())
+    assert via_episode.poses == world.poses and via_episode.num_agents == 3
     np.testing.assert_array_equal(frames[0].rgb, frames[1].rgb)
     np.testing.assert_array_equal(frames[0].depth, frames[1].depth)
     np.testing.assert_array_equal(frames[0].instance_ids, frames[1].instance_ids)

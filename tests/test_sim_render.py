@@ -180,3 +180,28 @@ def test_agent_pixel_window_never_cuts_the_silhouette(scene, intr, monkeypatch):
                 np.testing.assert_array_equal(a.depth, b.depth)
                 seen += int((a.instance_ids < 0).any())
     assert seen >= 10
+
+
+def test_instance_ids_match_a_generated_house(intr):
+    from goalvlm.sim.house import generate_house
+    from goalvlm.sim.navigation import NavigationGrid
+
+    house = generate_house(10_003)
+    nav = NavigationGrid(house)
+    renderer = Renderer(house, intr)
+    rng = np.random.default_rng(0)
+    special = set(np.unique(house.face_instance[house.face_material > 0]).tolist())  # mirrors, glass
+    checked = set()
+    for _ in range(12):
+        x, y = nav.random_navigable_point(rng, nav.largest_component())
+        pose = (x, y, float(rng.uniform(-math.pi, math.pi)))
+        f = renderer.render(pose, H_CAM)
+        ids = set(np.unique(f.instance_ids).tolist())
+        assert ids <= {0, *house.instances}
+        pts = depth_to_world(f.depth, intr, pose, H_CAM)
+        for iid in ids - {0} - special:
+            inst = house.instances[iid]
+            p = pts[f.instance_ids == iid]
+            assert (p >= inst.bbox_min - 0.01).all() and (p <= inst.bbox_max + 0.01).all(), inst.category
+            checked.add(iid)
+    assert len(checked) >= 5

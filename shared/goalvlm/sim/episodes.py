@@ -186,6 +186,15 @@ class Episode:
         return scene
 
 
+    def make_world(self, cfg=None, scene=None, seed: int | None = None, **kwargs):
+        """A :class:`goalvlm.sim.world.World` at this episode's start (``scene`` defaults to
+        :meth:`load_scene`; ``seed`` seeds the actuation noise, default the episode's seed)."""
+        from goalvlm.sim.world import World
+
+        return World(scene if scene is not None else self.load_scene(), cfg, num_agents=self.num_agents,
+                     seed=self.seed if seed is None else seed, start_poses=self.start_poses, **kwargs)
+
+
 def scene_seed(split: str, index: int) -> int:
     """The house seed of episode ``index`` of ``split`` (ranges in the module doc)."""
     if split not in SPLIT_SCENE_SEEDS:
