@@ -26,7 +26,7 @@ import numpy as np
 from goalvlm.bus import AliveChange, Node, key_events, key_fused_map, key_sim_control, key_sim_report, key_task
 from goalvlm.config import GoalVLMConfig
 from goalvlm.evaluation.runner import EpisodeTrace, _json_safe
-from goalvlm.evaluation.store import RunStore
+from goalvlm.evaluation.store import RunStore, atomic_write_json
 from goalvlm.messages import Event, FusedMap, SimControl, SimReport, Task
 from goalvlm.metrics import BUDGET_EXHAUSTED, STOP_CALLED, EpisodeResult, score_subtask
 from goalvlm.runtime.episodes import load_episode
@@ -250,6 +250,7 @@ class Mission:
             return 1
         summary = write_reports(store, options, {"runtime": rt.model_dump()}, wall_s=time.perf_counter() - t0,
                                 indices=indices)
+        atomic_write_json(store.root / "bus_drops.json", self.node.drops.stats())
         metrics = summary["metrics"]
         self.status_line = {"state": "done", **metrics}
         self._event("info", run_complete=True, out=str(store.root), **{k: v for k, v in metrics.items()

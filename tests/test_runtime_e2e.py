@@ -1,0 +1,226 @@
+"""The distributed runtime end to end: real processes (detector, reasoner, fusion, sim, agents, mission)
+over Zenoh on 127.0.0.1 (multicast off) and HTTP, a 2-agent episode in a small generated house."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from goalvlm.bus import (
+    key_all_agents,
+    key_all_frontier_utilities,
+    key_assignment,
+    key_diag,
+    key_frontier_utilities,
+    key_fused_map,
+    key_map,
+    key_obs,
+    key_sim_control,
+    key_sim_report,
+    key_state,
+    key_task,
+)
+from goalvlm.launcher import LocalStation, free_port
+from goalvlm.messages import Event, FusedMap, SimReport
+
+pytestmark = pytest.mark.timeout(240)
+
+BUDGET = 16
+RUN_ENV = {
+    "GOALVLM_SIM__NUM_AGENTS": "2",
+    "GOALVLM_RUNTIME_HOUSE": "small",
+    "GOALVLM_RUNTIME_SPLIT": "val",
+    "GOALVLM_RUNTIME_FIRST_INDEX": "1",
+    "GOALVLM_RUNTIME_MAX_SUBTASKS": "2",
+    "GOALVLM_POLICY__STEP_BUDGET": str(BUDGET),
+    "GOALVLM_POLICY__USE_MEMORY": "false",
+    "GOALVLM_RUNTIME_AGENT_WAIT_S": "60",
+    "GOALVLM_DETECTOR__TIMEOUT_S": "20",
+    "GOALVLM_REASONER__TIMEOUT_S": "20",
+}
+
+
+@pytest.fixture(scope="module")
+def model_servers(tmp_path_factory):
+    """One detector (sim backend) and one reasoner (prior backend) for every test of the module."""
+    station = LocalStation("servers", tmp_path_factory.mktemp("servers"), dict(RUN_ENV))
+    try:
+        servers = [station.start("detector"), station.start("reasoner")]
+        for s in servers:
+            station.wait_ready(s, 180)
+        yield station.detector_port, station.reasoner_port
+    finally:
+        station.close()
+
+
+class Run:
+    """Fusion, sim, two agents and the mission of one test, watched from the launcher's hub."""
+
+    def __init__(self, name: str, out: Path, ports: tuple[int, int], pictures: bool = False):
+        self.out = out
+        env = dict(RUN_ENV, GOALVLM_RUNTIME_OUT=str(out), GOALVLM_RUNTIME_PICTURES=str(pictures).lower())
+        self.station = LocalStation(f"{name}{free_port()}", out / "logs", env)
+        self.station.detector_port, self.station.reasoner_port = ports
+        self.steps: list[SimReport] = []
+        self.cond = threading.Condition()
+        self.station.hub.subscribe(key_sim_report(self.station.mission), SimReport, self._on_report)
+
+    def _on_report(self, r: SimReport, key: str) -> None:
+        with self.cond:
+            self.steps.append(r)
+            self.cond.notify_all()
+
+    def start_bus(self) -> None:
+        s = self.station
+        svcs = [s.start("fusion"), s.start("sim")]
+        svcs += [s.start("agent", f"agent-{i}", {"GOALVLM_RUNTIME_AGENT_ID": str(i)}) for i in range(2)]
+        for svc in svcs:
+            s.wait_ready(svc, 120)
+
+    def start_mission(self):
+        return self.station.start("mission")
+
+    def wait_step(self, step: int, timeout_s: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not any(r.status == "step" and r.step >= step for r in self.steps):
+                assert time.monotonic() < deadline, f"no step {step} within {timeout_s} s"
+                self.cond.wait(0.2)
+
+    def wait_mission(self, mission, timeout_s: float = 150.0) -> int:
+        rc = mission.popen.wait(timeout=timeout_s)
+        assert rc == 0, mission.log_tail(60)
+        return rc
+
+    def diag(self, service: str, node_id: int) -> dict:
+        ev = self.station.hub.get_one(key_diag(self.station.mission, service, node_id), Event, timeout_s=3.0)
+        assert ev is not None, f"no diagnostics from {service}/{node_id}"
+        return ev.payload
+
+    def rows(self) -> list[dict]:
+        with (self.out / "subtasks.csv").open() as f:
+            return list(csv.DictReader(f))
+
+    def step_log(self) -> list[dict]:
+        (path,) = (self.out / "steps").glob("*.jsonl")
+        return [json.loads(line) for line in path.read_text().splitlines()]
+
+    def close(self) -> None:
+        self.station.close()
+
+
+def _inject_garbage(run: Run) -> list[str]:
+    """A malformed payload (and a valid message of the wrong kind) on every key a service subscribes to."""
+    m = run.station.mission
+    hub = run.station.hub
+    keys = [key_obs(m, 0), key_obs(m, 1), key_fused_map(m), key_assignment(m), key_task(m), key_state(m, 0),
+            key_map(m, 0), key_frontier_utilities(m, 1), key_all_agents(m, "cmd").replace("*", "0"),
+            key_sim_control(m), key_sim_report(m)]
+    assert key_all_frontier_utilities(m).endswith("*")
+    for key in keys:
+        hub.publish_raw(key, b"\x93not a message")
+        hub.publish_raw(key, b"\x81\xa3abc\x01")  # msgpack map without an envelope
+    time.sleep(1.0)
+    return keys
+
+
+def test_two_agent_episode_completes_is_deterministic_and_drops_malformed_messages(model_servers, tmp_path):
+    results = []
+    for attempt in range(2):
+        run = Run(f"det{attempt}", tmp_path / f"run{attempt}", model_servers, pictures=attempt == 0)
+        try:
+            run.start_bus()
+            if attempt == 1:
+                keys = _inject_garbage(run)
+                m = run.station.mission
+                drops = {(svc, i): run.diag(svc, i)["drops"] for svc, i in
+                         [("agent", 0), ("agent", 1), ("fusion", 0), ("sim", 0)]}
+                assert drops[("agent", 0)].get(key_obs(m, 0), {}).get("malformed") == 2
+                assert drops[("agent", 1)].get(key_obs(m, 1), {}).get("malformed") == 2
+                for aid in (0, 1):
+                    for key in (key_fused_map(m), key_assignment(m), key_task(m)):
+                        assert sum(drops[("agent", aid)].get(key, {}).values()) == 2, (aid, key)
+                    assert sum(drops[("agent", aid)].get(key_state(m, 0), {}).values()) == 2
+                for key in (key_map(m, 0), key_frontier_utilities(m, 1), key_task(m), key_state(m, 0)):
+                    assert sum(drops[("fusion", 0)].get(key, {}).values()) == 2, key
+                for key in (key_sim_control(m), keys[8], key_state(m, 0)):
+                    assert sum(drops[("sim", 0)].get(key, {}).values()) == 2, key
+            mission = run.start_mission()
+            if attempt == 1:
+                run.station.wait_ready(mission, 60)
+                run.station.hub.publish_raw(key_sim_report(m), b"garbage")
+                run.station.hub.publish_raw(key_sim_report(m), b"\x81\xa3abc\x01")
+            run.wait_mission(mission)
+            agents = [run.diag("agent", i) for i in (0, 1)]
+            fusion = run.diag("fusion", 0)
+            if attempt == 1:  # the mission has exited: it leaves its drop counters in the run folder
+                mission_drops = json.loads((run.out / "bus_drops.json").read_text())
+                assert mission_drops[key_sim_report(m)] == {"malformed": 2}
+            results.append((run.rows(), run.step_log()))
+        finally:
+            run.close()
+        assert all(a["steps"] > 0 and a["fusion_timeouts"] == 0 for a in agents), agents
+        assert sum(a["broker_allocations"] for a in agents) > 0 and fusion["allocations"] > 0
+        assert all(a["solo_allocations"] == 0 for a in agents)
+        rows = results[-1][0]
+        assert len(rows) == 2 and all(int(r["steps"]) <= BUDGET for r in rows)
+        assert all(r["stop_reason"] in ("stop", "budget") and r["num_agents"] == "2" for r in rows)
+        if attempt == 0:
+            out = tmp_path / "run0"
+            summary = json.loads((out / "results.json").read_text())
+            assert summary["metrics"]["subtasks"] == 2 and 0.0 <= summary["metrics"]["SR"] <= 1.0
+            assert list((out / "trajectories").glob("*.png"))
+            record = json.loads(next((out / "episodes").glob("*.json")).read_text())
+            assert record["missing_commands"] == 0 and record["runtime"] == "distributed"
+    (rows_a, steps_a), (rows_b, steps_b) = results
+    assert rows_a == rows_b
+    assert [s["poses"] for s in steps_a] == [s["poses"] for s in steps_b]
+
+
+def test_killing_one_agent_mid_episode_lets_the_other_finish(model_servers, tmp_path):
+    run = Run("kill", tmp_path, model_servers)
+    try:
+        run.start_bus()
+        mission = run.start_mission()
+        run.wait_step(3)
+        run.station.kill("agent-1", signal.SIGKILL)
+        run.wait_mission(mission)
+        steps = run.step_log()
+        assert steps[-1]["live"] == [0]
+        rows = run.rows()
+        assert len(rows) == 2
+        assert any(0 in r.live_agents and 1 not in r.live_agents for r in run.steps if r.status == "step")
+        assert run.diag("fusion", 0)["live_agents"] == [0]
+        assert run.diag("agent", 0)["steps"] > BUDGET - 4  # agent 0 kept acting after agent 1 died
+    finally:
+        run.close()
+
+
+def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path):
+    run = Run("fusion", tmp_path, model_servers)
+    try:
+        run.start_bus()
+        mission = run.start_mission()
+        run.wait_step(2)
+        run.station.kill("fusion", signal.SIGKILL)
+        with run.cond:
+            at_kill = max(r.step for r in run.steps if r.status == "step")
+        run.wait_step(at_kill + 3)  # the agents go on alone
+        solo = [run.diag("agent", i)["solo_allocations"] for i in (0, 1)]
+        fusion = run.station.start("fusion", "fusion")
+        run.station.wait_ready(fusion, 60)
+        run.wait_mission(mission)
+        fused = run.station.hub.get_one(key_fused_map(run.station.mission), FusedMap, timeout_s=3.0)
+        assert fused is not None and fused.contributors == [0, 1]  # both resynchronised with full maps
+        assert (fused.channels[1] > 0).sum() > 500
+        agents = [run.diag("agent", i) for i in (0, 1)]
+        assert all(a["steps"] >= 5 for a in agents)
+        assert sum(solo) >= 0 and all(a["solo_allocations"] >= s for a, s in zip(agents, solo, strict=True))
+        assert len(run.rows()) == 2
+    finally:
+        run.close()
