@@ -78,7 +78,8 @@ class PlanningConfig(_Section):
     turn_deg: float = 30.0
     small_turn_deg: float = 10.0
     short_term_goal_cells: int = 25  # clip, 1.25 m
-    stop_radius_m: float = 0.8  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    stop_radius_m: float = 0.85  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    stuck_stop_radius_m: float = 0.95  # blocked this close to the goal: STOP rather than push
     collision_move_threshold_m: float = 0.05
     max_stuck_steps: int = 12
     plan_window_margin_cells: int = 40
@@ -102,6 +103,7 @@ class PolicyConfig(_Section):
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     distance_weight: float = 0.0  # optional path-distance term (not in the paper; 0 = the paper's U)
     frontier_arrival_m: float = 0.5
+    blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped
     give_up_no_frontier_steps: int = 24  # no frontier and no goal for this long: STOP
     step_budget: int = 500
 

@@ -24,7 +24,6 @@ import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-import cv2
 import numpy as np
 
 from goalvlm.actions import Action
@@ -44,7 +43,7 @@ from goalvlm.perception import (
     Reasoner,
     ReasonRequest,
 )
-from goalvlm.planning import Controller, Planner, disk_kernel, geodesic_distance, traversable_map
+from goalvlm.planning import Controller, Planner, traversable_map
 from goalvlm.value_map import ValueMap
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
@@ -141,7 +140,7 @@ class NavigationAgent:
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
         self._fused: np.ndarray | None = None
-        self._stop_kernel = disk_kernel(max(1, int(round(cfg.planning.stop_radius_m / self.res))))
+        self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
 
     # ------------------------------------------------------------------ task
     def start_subtask(self, goal_text: str) -> None:
@@ -257,11 +256,18 @@ class NavigationAgent:
     def needs_frontier(self) -> bool:
         if self.state.mode != Mode.EXPLORE or self._approach_target() is not None:
             return False
-        if self._target is None or self.controller.status.gave_up:
+        if self._target is None:
+            return True
+        if self.controller.status.gave_up or self._arrived(self._target.waypoint):
+            # reached (or cannot reach) it and it is still a frontier: its unknown side cannot be seen from
+            # here (a window, under furniture); never offer it again
+            self._blacklist.append(self._target.waypoint)
+            self.controller.reset(clear_collisions=False)
+            self._target = None
             return True
         if self._steps_since_replan >= self.cfg.policy.replan_period_steps:
             return True
-        return self._arrived(self._target.waypoint) or not self._still_frontier(self._target)
+        return not self._still_frontier(self._target)
 
     def propose(self, fused: np.ndarray) -> Proposal:
         """Frontier candidates on the fused map and this agent's utility for each (see module docstring)."""
@@ -272,10 +278,10 @@ class NavigationAgent:
         trav = traversable_map(obstacle, fused[VISITED] > 0.5, self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
-        source = np.zeros(trav.shape, bool)
-        source[agent_cell] = True
-        dist = geodesic_distance(trav, source)
-        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, dist, self.res)
+        # extract_frontiers marches the agent's distance field over the explored box only (fast)
+        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
+                                      max_candidates=0)
+        frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
         if not frontiers:
             return Proposal(self.agent_id, [], np.zeros(0))
         name = self.cfg.policy.name
@@ -406,10 +412,15 @@ class NavigationAgent:
                     return self._explore(obstacle, visited, rc)
                 self.state.why = "at remembered instance: looking for confirmation"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
+        status = self.controller.status
+        blocked = status.collided or status.gave_up
+        if source == "detector" and blocked and near <= self.cfg.planning.stuck_stop_radius_m:
+            # blocked right next to the goal: closer is not possible from here, and this is inside success range
+            self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         # plan to free cells within the stop radius of the goal; cells of the object itself are obstacles
-        region = cv2.dilate(goal, self._stop_kernel) > 0
-        plan = self.planner.plan(obstacle, visited, self._agent_cell(), region | (goal > 0),
-                                 collision=self.controller.collision)
+        plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0, collision=self.controller.collision,
+                                 goal_radius_cells=int(self.cfg.planning.stop_radius_m / self.res))
         self.state.why = f"approach {source} goal, {near:.2f} m (path {plan.distance_m:.2f} m)"
         if not plan.reachable and source == "memory":
             self.memory.mark_rejected(self._memory_goal)
@@ -433,6 +444,7 @@ class NavigationAgent:
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), target.waypoint,
                                  collision=self.controller.collision)
         if not plan.reachable:
+            self._blacklist.append(target.waypoint)
             self._target = None  # re-allocated next step
             self.state.why = "frontier became unreachable"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
@@ -449,6 +461,10 @@ class NavigationAgent:
         r, c = self._agent_rc()
         n = self.frame.size_cells
         return (min(max(int(math.floor(r)), 0), n - 1), min(max(int(math.floor(c)), 0), n - 1))
+
+    def _blacklisted(self, cell: tuple[int, int]) -> bool:
+        r = self.cfg.policy.blacklist_radius_m / self.res
+        return any(math.hypot(cell[0] - b[0], cell[1] - b[1]) <= r for b in self._blacklist)
 
     def _arrived(self, cell: tuple[int, int]) -> bool:
         r, c = self._agent_rc()

@@ -77,15 +77,21 @@ def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
 
 
 def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
-                trace: EpisodeTrace | None = None) -> tuple[EpisodeResult, dict[str, Any]]:
+                trace: EpisodeTrace | None = None, scene=None) -> tuple[EpisodeResult, dict[str, Any]]:
     """Run every subtask of ``episode`` (a ``goalvlm.sim.episodes.Episode``); returns the scored result
-    and run statistics."""
+    and run statistics. ``scene`` saves regenerating the house when the caller has it."""
     from goalvlm.sim.world import World
 
-    scene = episode.build_scene()
+    scene = scene if scene is not None else episode.load_scene()
     num_agents = len(episode.start_poses)
     world = World(scene, cfg, num_agents=num_agents, seed=episode.seed, start_poses=episode.start_poses)
     team = build_team(cfg, num_agents, episode.seed)
+    if cfg.detector.backend == "sim":
+        # one batched encoding of every label the simulated detector will compare prompts with
+        from goalvlm.text import get_text_encoder
+
+        texts = {t for inst in scene.instances.values() for t in (inst.category, inst.description) if t}
+        get_text_encoder().encode(sorted(texts) + [t.goal_text for t in episode.tasks])
     budget = cfg.policy.step_budget
     episode_id = episode_id or episode.episode_id
     if trace is not None:
@@ -154,8 +160,9 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
         "memory_rejections": sum(a.state.memory_rejections for a in team.agents),
         "replans": sum(a.state.replans for a in team.agents),
     }
-    result = EpisodeResult(episode_id=episode_id, subtasks=subtasks, scene=str(episode.scene_ref),
-                           num_agents=num_agents, seed=episode.seed)
+    scene_name = str(episode.scene.get("seed", episode.scene))
+    result = EpisodeResult(episode_id=episode_id, subtasks=subtasks, scene=scene_name, num_agents=num_agents,
+                           seed=episode.seed)
     return result, stats
 
 
@@ -172,13 +179,22 @@ def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool =
                     out: str | None = None) -> dict[str, Any]:
     """The worker entry of ``goalvlm eval``: generate episode ``index`` of the split, run it, return its record."""
     from goalvlm.sim.episodes import generate_episode
+    from goalvlm.sim.house import generate_house
 
     cfg = config_for(options)
-    episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"))
+    houses: dict[int, Any] = {}
+
+    def house(seed: int):
+        if seed not in houses:
+            houses[seed] = generate_house(seed)
+        return houses[seed]
+
+    t0 = time.perf_counter()
+    episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"),
+                               house=house)
     episode_id = episode_id_for(options, index)
     trace = EpisodeTrace() if draw_trajectory else None
-    t0 = time.perf_counter()
-    result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace)
+    result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace, scene=next(iter(houses.values())))
     wall = time.perf_counter() - t0
     record = result.to_dict()
     record.update({"index": index, "wall_s": wall, **stats})
