@@ -1,0 +1,30 @@
+# One image for every Python service of the ground station (detector, reasoner, agent, fusion, sim,
+# mission, gateway); compose picks the service with `goalvlm serve <name>`.
+#   docker build -f deploy/Dockerfile -t goalvlm/station:0.1.0 .
+#   GPU torch: --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu124
+FROM python:3.11.11-slim-bookworm
+
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    HF_HUB_OFFLINE=1 \
+    TRANSFORMERS_OFFLINE=1 \
+    TOKENIZERS_PARALLELISM=false \
+    GOALVLM_RUNTIME_READY_FILE=/tmp/goalvlm-ready
+
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+# torch first, from the chosen index, so nothing else can pull another build
+RUN pip install torch==2.13.0 --index-url "${TORCH_INDEX_URL}"
+COPY pyproject.toml README.md ./
+COPY shared ./shared
+COPY services ./services
+RUN pip install -e . \
+    && useradd --create-home --uid 1000 goalvlm \
+    && mkdir -p /app/runs && chown goalvlm /app/runs
+USER goalvlm
+# models come from volumes (/models), never from the network at run time
+CMD ["goalvlm", "--help"]

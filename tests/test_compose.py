@@ -1,0 +1,119 @@
+"""compose.yaml and deploy/ checked without a Docker engine: services, profiles, pinned images, GPU
+reservations, healthchecks, agents that scale without per-replica settings, env files that are valid
+configuration."""
+
+from __future__ import annotations
+
+import os
+import re
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+import yaml
+from goalvlm.config import GoalVLMConfig
+from goalvlm.runtime.settings import RuntimeSettings
+from goalvlm.serve import SERVICES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load((ROOT / "compose.yaml").read_text())
+
+
+def _env_files(svc: dict) -> list[Path]:
+    files = svc.get("env_file", [])
+    return [ROOT / f for f in ([files] if isinstance(files, str) else files)]
+
+
+def _env(svc: dict) -> dict[str, str]:
+    env: dict[str, str] = {}
+    for path in _env_files(svc):
+        for line in path.read_text().splitlines():
+            line = line.strip()
+            if line and not line.startswith("#"):
+                key, _, value = line.partition("=")
+                env[key] = value
+    inline = svc.get("environment", {})
+    env.update(inline if isinstance(inline, dict) else dict(x.split("=", 1) for x in inline))
+    return env
+
+
+def _volume(spec: str) -> tuple[str, str]:
+    """``(source, target)`` of a short volume spec (the source may hold ``${VAR:-default}``)."""
+    if spec.endswith((":ro", ":rw")):
+        spec = spec[:-3]
+    source, target = spec.rsplit(":", 1)
+    return source, target
+
+
+def test_services_and_profiles(compose):
+    services = compose["services"]
+    assert {"zenohd", "detector", "reasoner", "fusion", "mission", "agent", "sim", "gateway"} <= set(services)
+    assert services["sim"]["profiles"] == ["sim"]
+    assert services["gateway"]["profiles"] == ["drones"]
+    for name in ("zenohd", "detector", "reasoner", "fusion", "mission", "agent"):
+        assert "profiles" not in services[name], name
+
+
+def test_images_are_pinned_and_zenohd_matches_the_python_package(compose):
+    for name, svc in compose["services"].items():
+        image = svc["image"]
+        assert re.fullmatch(r"[\w./-]+:[\w.-]+", image) and not image.endswith(":latest"), (name, image)
+    assert compose["services"]["zenohd"]["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    dockerfile = (ROOT / compose["services"]["fusion"]["build"]["dockerfile"]).read_text()
+    assert re.search(r"^FROM python:3\.11\.\d+-slim", dockerfile, re.M)
+    assert "torch==2.13.0" in dockerfile
+
+
+def test_agents_scale_without_per_replica_settings(compose):
+    agent = compose["services"]["agent"]
+    assert "ports" not in agent and "container_name" not in agent and "hostname" not in agent
+    env = _env(agent)
+    assert "GOALVLM_RUNTIME_AGENT_ID" not in env  # each replica claims a free id
+    assert env["GOALVLM_BUS__MODE"] == "client" and "zenohd" in env["GOALVLM_BUS__CONNECT"]
+    assert {"detector", "reasoner", "zenohd"} <= set(agent["depends_on"])
+
+
+def test_model_servers_reserve_a_gpu_and_mount_models(compose):
+    for name in ("detector", "reasoner"):
+        svc = compose["services"][name]
+        devices = svc["deploy"]["resources"]["reservations"]["devices"]
+        assert any("gpu" in d["capabilities"] for d in devices), name
+        assert any(_volume(v)[1] == "/models" for v in svc["volumes"]), name
+
+
+def test_healthchecks_and_commands(compose):
+    for name, svc in compose["services"].items():
+        if name == "zenohd":
+            continue
+        assert svc["healthcheck"]["test"], name
+        command = svc["command"]
+        assert command[:2] == ["goalvlm", "serve"] and command[2] in SERVICES, (name, command)
+
+
+def test_mounted_files_and_env_files_exist_and_are_valid_config(compose, monkeypatch):
+    for name, svc in compose["services"].items():
+        for vol in svc.get("volumes", []):
+            src = _volume(vol)[0]
+            if src.startswith("./deploy"):
+                assert (ROOT / src).exists(), (name, src)
+        for path in _env_files(svc):
+            assert path.exists(), (name, path)
+        for key in [k for k in os.environ if k.startswith("GOALVLM_")]:
+            monkeypatch.delenv(key)
+        env = _env(svc)
+        for key, value in env.items():
+            monkeypatch.setenv(key, value)
+        GoalVLMConfig()  # raises on an unknown or ill-typed setting
+        RuntimeSettings()
+        for key in env:
+            monkeypatch.delenv(key)
+
+
+def test_router_config_listens_on_the_published_port(compose):
+    text = (ROOT / "deploy/zenoh/router.json5").read_text()
+    assert 'mode: "router"' in text and "tcp/0.0.0.0:7447" in text and "enabled: false" in text
+    assert "7447:7447" in compose["services"]["zenohd"]["ports"]
