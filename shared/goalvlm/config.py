@@ -103,6 +103,8 @@ class PolicyConfig(_Section):
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     distance_weight: float = 0.0  # optional path-distance term (not in the paper; 0 = the paper's U)
     frontier_arrival_m: float = 0.5
+    approach_stall_steps: int = 40  # approaching a goal without getting 10 cm closer for this long: drop it
+    close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped
     give_up_no_frontier_steps: int = 24  # no frontier and no goal for this long: STOP
     step_budget: int = 500

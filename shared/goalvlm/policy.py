@@ -140,6 +140,12 @@ class NavigationAgent:
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
         self._fused: np.ndarray | None = None
+        # cells looked at from up close (small objects are only detected there); fused by the team like the map
+        self.close_seen = np.zeros(self.frame.shape, bool)
+        self._team_close_seen: np.ndarray | None = None
+        self._approach_best = math.inf  # best path distance to the goal in this approach
+        self._approach_stall = 0  # steps without getting closer
+        self.exhausted = False  # no frontier, no goal: this agent has nothing left to do
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
 
     # ------------------------------------------------------------------ task
@@ -161,6 +167,10 @@ class NavigationAgent:
         self._no_frontier_steps = 0
         self._memory_goal = None
         self._memory_look_steps = 0
+        self._blacklist = []
+        self._approach_best = math.inf
+        self._approach_stall = 0
+        self.exhausted = False
         if self.memory is not None and self.cfg.policy.use_memory:
             matches = [m for m in self.memory.query(self.state.goal_text) if not m.rejected]
             if matches:
@@ -206,6 +216,11 @@ class NavigationAgent:
         seen = weights > 0
         explored = self.map.grid[EXPLORED, r0:r1, c0:c1]
         explored[seen] = 1.0
+        x, y, _ = obs.pose
+        rows, cols = np.nonzero(seen)
+        cx, cy = self.frame.cell_to_world(rows + r0, cols + c0)
+        near = np.hypot(cx - x, cy - y) <= self.cfg.policy.close_range_m
+        self.close_seen[rows[near] + r0, cols[near] + c0] = True
 
     def _detect(self, obs: AgentObservation) -> list[Detection]:
         if self.detector is None or obs.rgb is None:
@@ -272,6 +287,8 @@ class NavigationAgent:
     def propose(self, fused: np.ndarray) -> Proposal:
         """Frontier candidates on the fused map and this agent's utility for each (see module docstring)."""
         self._fused = fused
+        if self._team_close_seen is None:
+            self._team_close_seen = self.close_seen
         agent_cell = self._agent_cell()
         obstacle = fused[OBSTACLE] > 0.5
         explored = fused[EXPLORED] > 0.5
@@ -282,6 +299,12 @@ class NavigationAgent:
         frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
                                       max_candidates=0)
         frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
+        if not frontiers and self._team_close_seen is not None:
+            # the map has no frontier left but the goal was not found: cover what was only seen from afar
+            close = self._team_close_seen & explored
+            frontiers = extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav, None, self.res,
+                                          max_candidates=0)
+            frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
         if not frontiers:
             return Proposal(self.agent_id, [], np.zeros(0))
         name = self.cfg.policy.name
@@ -422,6 +445,21 @@ class NavigationAgent:
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0, collision=self.controller.collision,
                                  goal_radius_cells=int(self.cfg.planning.stop_radius_m / self.res))
         self.state.why = f"approach {source} goal, {near:.2f} m (path {plan.distance_m:.2f} m)"
+        if plan.distance_m < self._approach_best - 0.1:
+            self._approach_best = plan.distance_m
+            self._approach_stall = 0
+        else:
+            self._approach_stall += 1
+        if self._approach_stall > self.cfg.policy.approach_stall_steps or (not plan.reachable and source == "detector"):
+            # not getting any closer: a false detection or an unreachable spot; forget it and explore again
+            self.state.why = "goal approach stalled: dropped, exploring"
+            self.projector.reset()
+            self._approach_best, self._approach_stall = math.inf, 0
+            if source == "memory":
+                self.memory.mark_rejected(self._memory_goal)
+                self._memory_goal = None
+            self.state.mode = Mode.EXPLORE
+            return self._explore(obstacle, visited, rc)
         if not plan.reachable and source == "memory":
             self.memory.mark_rejected(self._memory_goal)
             self._memory_goal = None
@@ -436,8 +474,10 @@ class NavigationAgent:
         if target is None:
             self._no_frontier_steps += 1
             if self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps:
-                self.state.why = "no frontier left and no goal: STOP (give up)"
-                return Action.STOP
+                self.exhausted = True
+                if self.team_exhausted():
+                    self.state.why = "no frontier left and no goal for the whole team: STOP (give up)"
+                    return Action.STOP
             self.state.why = "no frontier: scanning"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         self._no_frontier_steps = 0
@@ -461,6 +501,10 @@ class NavigationAgent:
         r, c = self._agent_rc()
         n = self.frame.size_cells
         return (min(max(int(math.floor(r)), 0), n - 1), min(max(int(math.floor(c)), 0), n - 1))
+
+    def team_exhausted(self) -> bool:
+        """Overridden by ``Team`` (every agent exhausted); alone, this agent's own verdict."""
+        return self.exhausted
 
     def _blacklisted(self, cell: tuple[int, int]) -> bool:
         r = self.cfg.policy.blacklist_radius_m / self.res
@@ -491,6 +535,11 @@ class Team:
         self.agents = agents
         self.allocation = allocation
         self.fused: np.ndarray | None = None
+        for a in agents:
+            a.team_exhausted = self._all_exhausted  # one agent out of frontiers does not end the team's search
+
+    def _all_exhausted(self) -> bool:
+        return all(a.exhausted for a in self.agents)
 
     def start_subtask(self, goal_text: str) -> None:
         for a in self.agents:
@@ -502,6 +551,9 @@ class Team:
         for agent, obs in zip(self.agents, observations, strict=True):
             agent.perceive(obs)
         self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
+        close = np.logical_or.reduce([a.close_seen for a in self.agents])
+        for a in self.agents:
+            a._team_close_seen = close
         # a goal confirmed by one agent is known to all (shared fused map and memory)
         self._share_goal()
         needing = [a for a in self.agents if a.needs_frontier()]
