@@ -265,7 +265,7 @@ def test_agent_near_or_outside_the_map_edge(cfg, intr):
 
 
 def test_interim_demo_writes_maps_and_confirms_the_goal(tmp_path):
-    from goalvlm.demo import main
+    from goalvlm.synthetic_demo import main
 
     assert main(["--out", str(tmp_path)]) == 0
     import json
