@@ -54,6 +54,7 @@ class GoalConfig(_Section):
     depth_percentile_high: float = 60.0
     depth_inlier_margin_m: float = 0.30
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
+    wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
     success_radius_m: float = 1.0
 
 
@@ -78,8 +79,8 @@ class PlanningConfig(_Section):
     turn_deg: float = 30.0
     small_turn_deg: float = 10.0
     short_term_goal_cells: int = 25  # clip, 1.25 m
-    stop_radius_m: float = 0.85  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
-    stuck_stop_radius_m: float = 0.95  # blocked this close to the goal: STOP rather than push
+    stop_radius_m: float = 0.75  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    stuck_stop_radius_m: float = 0.85  # blocked this close to the goal: STOP rather than push
     collision_move_threshold_m: float = 0.05
     max_stuck_steps: int = 12
     plan_window_margin_cells: int = 40
@@ -103,6 +104,7 @@ class PolicyConfig(_Section):
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     distance_weight: float = 0.0  # optional path-distance term (not in the paper; 0 = the paper's U)
     frontier_arrival_m: float = 0.5
+    tall_obstacle_min_m: float = 1.0  # obstacle points this high block a line of sight (the goal wall check)
     approach_stall_steps: int = 40  # approaching a goal without getting 10 cm closer for this long: drop it
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped

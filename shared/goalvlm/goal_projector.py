@@ -179,7 +179,10 @@ class GoalProjector:
         length = np.hypot(dx, dy)
         steps = np.arange(res, max(float(length.max()), res) + res / 2.0, res / 2.0)
         frac = steps[None, :] / np.maximum(length[:, None], 1e-6)
-        along = frac < 1.0
+        # only a wall clearly in front of a point hides it: thin things on or against a wall (pictures, towels,
+        # an ironing board) have wall cells right behind them, and depth noise puts some of their points there
+        margin = self.cfg.goal.wall_check_margin_m
+        along = steps[None, :] < (length[:, None] - margin)
         sr, sc = self.frame.world_to_cell(x + dx[:, None] * frac, y + dy[:, None] * frac)
         inside = self.frame.in_bounds(sr, sc) & along
         sr_c, sc_c = np.clip(sr, 0, n - 1), np.clip(sc, 0, n - 1)

@@ -32,7 +32,7 @@ from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
 from goalvlm.geometry import CameraIntrinsics, MapFrame, wrap_angle
 from goalvlm.goal_projector import GoalProjector
-from goalvlm.mapping import EXPLORED, OBSTACLE, VISITED, SemanticMap
+from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, VISITED, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
     BackendUnavailable,
@@ -47,6 +47,7 @@ from goalvlm.planning import Controller, Planner, traversable_map
 from goalvlm.value_map import ValueMap
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
+TALL = NUM_BASE_CHANNELS  # the map channel of obstacles tall enough to block a line of sight
 
 
 class Mode(StrEnum):
@@ -84,6 +85,8 @@ class AgentState:
     last_action: Action | None = None
     detections: int = 0
     memory_hits: int = 0
+    goal_detections: int = 0  # frames with a detection of the goal above the threshold (this subtask)
+    goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
 
 
@@ -122,7 +125,11 @@ class NavigationAgent:
         self.reasoner = reasoner
         self.memory = memory
         self.frame = frame if frame is not None else MapFrame.from_config(cfg.mapping)
-        self.map = SemanticMap(cfg, self.frame)
+        # one semantic channel: "tall" obstacle points (walls, wardrobes) that block a line of sight at camera
+        # height; low furniture does not hide what is behind it, so it must not veto a detection
+        map_cfg = cfg.model_copy(deep=True)
+        map_cfg.mapping.num_semantic_channels = max(1, cfg.mapping.num_semantic_channels)
+        self.map = SemanticMap(map_cfg, self.frame)
         self.value_map = ValueMap(cfg, self.frame)
         self.projector = GoalProjector(cfg, self.frame)
         self.planner = Planner(cfg, self.frame.shape)
@@ -158,6 +165,8 @@ class NavigationAgent:
         self.state.goal_world = None
         self.state.goal_source = None
         self.state.why = "new subtask"
+        self.state.goal_detections = 0
+        self.state.goal_rejections = {}
         self.projector.reset()
         self.value_map.reset()  # the value map is goal-specific: c_t scored this goal's plausibility
         self.controller.reset(clear_collisions=False)
@@ -182,17 +191,23 @@ class NavigationAgent:
         self._pose = obs.pose
         self.state.steps += 1
         self._steps_since_replan += 1
-        self.map.update(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
+        self.map.update(obs.depth, obs.pose, obs.intrinsics, self._tall_labels(obs),
+                        camera_height_m=obs.camera_height_m)
         self.map.mark_visited(obs.pose)
         self._mark_seen_free_space(obs)
         detections = self._detect(obs)
         goal_dets = [d for d in detections if d.prompt == self.state.goal_text]
         best = max(goal_dets, key=lambda d: d.score, default=None)
-        obstacle = self.map.obstacle_mask()
+        obstacle = self.map.grid[TALL] > 0.5
         goal_obs = None
         if best is not None:
             goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
                                               camera_height_m=obs.camera_height_m)
+        if best is not None:
+            self.state.goal_detections += 1
+            if goal_obs is None or not goal_obs.accepted:
+                reason = "empty" if goal_obs is None else goal_obs.rejected_reason
+                self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
         confirmed = self.projector.observe(best.score if best is not None else 0.0, goal_obs)
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
@@ -202,6 +217,16 @@ class NavigationAgent:
         confidence = self._step_confidence(best)
         self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
                               camera_height_m=obs.camera_height_m)
+
+    def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
+        """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
+        intr = obs.intrinsics
+        h = self.cfg.camera.height_m if obs.camera_height_m is None else obs.camera_height_m
+        e = math.radians(self.cfg.camera.elevation_deg)
+        v = (np.arange(intr.height, dtype=np.float32)[:, None] - np.float32(intr.cy)) / np.float32(intr.fz)
+        depth = np.nan_to_num(obs.depth, nan=0.0, posinf=0.0)
+        height = h + depth * (np.float32(math.sin(e)) - v * np.float32(math.cos(e)))
+        return np.where(height >= self.cfg.policy.tall_obstacle_min_m, 0, -1).astype(np.int64)
 
     def _mark_seen_free_space(self, obs: AgentObservation) -> None:
         """Cells between the camera and the first return of every column were looked through: explored.

@@ -150,6 +150,9 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
                 "stop_why": states[stopper].why if stopper is not None else "",
                 "goal_source": states[stopper].goal_source if stopper is not None else None,
                 "degraded": sorted({k for s in states for k in s.degraded}),
+                "goal_detections": sum(s.goal_detections for s in states),
+                "goal_rejections": {k: sum(s.goal_rejections.get(k, 0) for s in states)
+                                    for k in sorted({k for s in states for k in s.goal_rejections})},
             },
         ))
     if trace is not None:
