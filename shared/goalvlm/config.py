@@ -102,8 +102,11 @@ class PolicyConfig(_Section):
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
-    distance_weight: float = 0.0  # optional path-distance term (not in the paper; 0 = the paper's U)
+    # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
+    distance_weight: float = 0.3
+    switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
+    arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it
     tall_obstacle_min_m: float = 1.0  # obstacle points this high block a line of sight (the goal wall check)
     approach_stall_steps: int = 40  # approaching a goal without getting 10 cm closer for this long: drop it
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close

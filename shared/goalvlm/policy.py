@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+import cv2
 import numpy as np
 
 from goalvlm.actions import Action
@@ -32,7 +33,7 @@ from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
 from goalvlm.geometry import CameraIntrinsics, MapFrame, wrap_angle
 from goalvlm.goal_projector import GoalProjector
-from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, VISITED, SemanticMap
+from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
     BackendUnavailable,
@@ -47,6 +48,8 @@ from goalvlm.planning import Controller, Planner, traversable_map
 from goalvlm.value_map import ValueMap
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
+_TRAIL_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+_BUMP_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
 TALL = NUM_BASE_CHANNELS  # the map channel of obstacles tall enough to block a line of sight
 
 
@@ -153,6 +156,12 @@ class NavigationAgent:
         self._approach_best = math.inf  # best path distance to the goal in this approach
         self._approach_stall = 0  # steps without getting closer
         self.exhausted = False  # no frontier, no goal: this agent has nothing left to do
+        # cells the agent's centre has occupied: the planner forces these free (the footprint disc of the
+        # map's VISITED channel is wider than that and would erase collision marks right in front of the agent)
+        self.trail = np.zeros(self.frame.shape, bool)
+        self._team_trail: np.ndarray | None = None
+        self._last_proposal: Proposal | None = None
+        self._arrival_steps = 0
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
 
     # ------------------------------------------------------------------ task
@@ -194,6 +203,8 @@ class NavigationAgent:
         self.map.update(obs.depth, obs.pose, obs.intrinsics, self._tall_labels(obs),
                         camera_height_m=obs.camera_height_m)
         self.map.mark_visited(obs.pose)
+        r, c = self._agent_cell()
+        self.trail[r, c] = True
         self._mark_seen_free_space(obs)
         detections = self._detect(obs)
         goal_dets = [d for d in detections if d.prompt == self.state.goal_text]
@@ -298,13 +309,23 @@ class NavigationAgent:
             return False
         if self._target is None:
             return True
-        if self.controller.status.gave_up or self._arrived(self._target.waypoint):
-            # reached (or cannot reach) it and it is still a frontier: its unknown side cannot be seen from
-            # here (a window, under furniture); never offer it again
-            self._blacklist.append(self._target.waypoint)
+        status = self.controller.status
+        if status.gave_up:
+            if status.stuck_steps > self.cfg.planning.max_stuck_steps:
+                self._blacklist.append(self._target.waypoint)  # cannot get there
+            # a cycle-guard give-up only asks for a fresh plan
             self.controller.reset(clear_collisions=False)
             self._target = None
             return True
+        if self._arrived(self._target.waypoint):
+            self._arrival_steps += 1
+            if self._arrival_steps > self.cfg.policy.arrival_look_steps:
+                # reached it, looked around, and it is still a frontier: its unknown side cannot be seen from
+                # here (a window, under furniture); never offer it again
+                self._blacklist.append(self._target.waypoint)
+                self._target = None
+                return True
+            return False
         if self._steps_since_replan >= self.cfg.policy.replan_period_steps:
             return True
         return not self._still_frontier(self._target)
@@ -317,7 +338,7 @@ class NavigationAgent:
         agent_cell = self._agent_cell()
         obstacle = fused[OBSTACLE] > 0.5
         explored = fused[EXPLORED] > 0.5
-        trav = traversable_map(obstacle, fused[VISITED] > 0.5, self.cfg.planning.agent_radius_m, self.res,
+        trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
@@ -331,14 +352,18 @@ class NavigationAgent:
                                           max_candidates=0)
             frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
         if not frontiers:
+            self._last_proposal = None
             return Proposal(self.agent_id, [], np.zeros(0))
         name = self.cfg.policy.name
         if name == "nearest-frontier":
             d = np.array([f.distance_m for f in frontiers])
-            return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
-        if name == "random":
-            return Proposal(self.agent_id, frontiers, self.rng.random(len(frontiers)))
-        return self._goalvlm_utilities(frontiers)
+            proposal = Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
+        elif name == "random":
+            proposal = Proposal(self.agent_id, frontiers, self.rng.random(len(frontiers)))
+        else:
+            proposal = self._goalvlm_utilities(frontiers)
+        self._last_proposal = proposal
+        return proposal
 
     def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
@@ -382,10 +407,23 @@ class NavigationAgent:
         return scores / scores.sum(), result.backend
 
     def assign(self, frontier: Frontier | None, utility: float = 0.0) -> None:
-        """Take the frontier the team allocated (or ``None`` when there is none)."""
-        if frontier is not None and (self._target is None or frontier.waypoint != self._target.waypoint):
+        """Take the frontier the team allocated (or ``None`` when there is none).
+
+        Hysteresis: on a periodic replan the agent keeps its current frontier while that is still a candidate
+        whose utility is within ``switch_margin`` of the new pick -- switching targets every few steps
+        wastes path length (SPL) and explores nothing.
+        """
+        current = self._target
+        if frontier is not None and current is not None and self._last_proposal is not None:
+            for f, u in zip(self._last_proposal.frontiers, self._last_proposal.utilities, strict=True):
+                if _close(f, current, 10) and float(u) >= utility - self.cfg.policy.switch_margin:
+                    frontier, utility = f, float(u)
+                    break
+        if frontier is not None and (current is None or not _close(frontier, current, 10)):
             self.controller.reset(clear_collisions=False)
             self.planner.reset()
+        if current is None or frontier is None or not _close(frontier, current, 10):
+            self._arrival_steps = 0
         self._target = frontier
         self._target_utility = utility
         self._steps_since_replan = 0
@@ -406,7 +444,7 @@ class NavigationAgent:
             return Action.STOP
         grid = fused if fused is not None else self.map.grid
         obstacle = grid[OBSTACLE] > 0.5
-        visited = grid[VISITED] > 0.5
+        visited = self._trail()
         rc = self._agent_rc()
         self.controller.update(rc, self._pose[2])
         approach = self._approach_target()
@@ -506,6 +544,9 @@ class NavigationAgent:
             self.state.why = "no frontier: scanning"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         self._no_frontier_steps = 0
+        if self._arrived(target.waypoint):
+            self.state.why = f"at frontier {target.frontier_id}: looking around"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), target.waypoint,
                                  collision=self.controller.collision)
         if not plan.reachable:
@@ -526,6 +567,15 @@ class NavigationAgent:
         r, c = self._agent_rc()
         n = self.frame.size_cells
         return (min(max(int(math.floor(r)), 0), n - 1), min(max(int(math.floor(c)), 0), n - 1))
+
+    def _trail(self) -> np.ndarray:
+        """Where agents' centres have been, grown by 2 cells so an agent is never boxed in by the inflation
+        of its own collision marks (those start ~4 cells ahead, so they still block the way forward)."""
+        trail = self.trail if self._team_trail is None else self._team_trail
+        grown = cv2.dilate(trail.view(np.uint8), _TRAIL_KERNEL) > 0
+        # a bump is newer evidence than having stood nearby: never force cells next to a collision mark free
+        near_bump = cv2.dilate(self.controller.collision.view(np.uint8), _BUMP_KERNEL) > 0
+        return (grown & ~near_bump) | trail
 
     def team_exhausted(self) -> bool:
         """Overridden by ``Team`` (every agent exhausted); alone, this agent's own verdict."""
@@ -560,6 +610,8 @@ class Team:
         self.agents = agents
         self.allocation = allocation
         self.fused: np.ndarray | None = None
+        radius = int(math.ceil(agents[0].cfg.planning.agent_radius_m / agents[0].res)) + 2
+        self._body_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
         for a in agents:
             a.team_exhausted = self._all_exhausted  # one agent out of frontiers does not end the team's search
 
@@ -577,8 +629,15 @@ class Team:
             agent.perceive(obs)
         self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
         close = np.logical_or.reduce([a.close_seen for a in self.agents])
+        trail = np.logical_or.reduce([a.trail for a in self.agents])
+        if len(self.agents) > 1:
+            # agents see each other and map each other's bodies as obstacles; nothing static can stand within
+            # an agent radius of where an agent's centre has been, so those cells are cleared
+            self.fused = self.fused.copy()
+            self.fused[OBSTACLE][cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0] = 0.0
         for a in self.agents:
             a._team_close_seen = close
+            a._team_trail = trail
         # a goal confirmed by one agent is known to all (shared fused map and memory)
         self._share_goal()
         needing = [a for a in self.agents if a.needs_frontier()]
