@@ -162,6 +162,7 @@ class NavigationAgent:
         self._team_trail: np.ndarray | None = None
         self._last_proposal: Proposal | None = None
         self._arrival_steps = 0
+        self._second_pass = False
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
 
     # ------------------------------------------------------------------ task
@@ -186,6 +187,7 @@ class NavigationAgent:
         self._memory_goal = None
         self._memory_look_steps = 0
         self._blacklist = []
+        self._second_pass = False
         self._approach_best = math.inf
         self._approach_stall = 0
         self.exhausted = False
@@ -536,7 +538,12 @@ class NavigationAgent:
         target = self._target
         if target is None:
             self._no_frontier_steps += 1
-            if self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps:
+            if self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps and not self._second_pass:
+                # one more pass before giving up: frontiers skipped earlier may be reachable from elsewhere now
+                self._second_pass = True
+                self._blacklist = []
+                self._no_frontier_steps = 0
+            elif self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps:
                 self.exhausted = True
                 if self.team_exhausted():
                     self.state.why = "no frontier left and no goal for the whole team: STOP (give up)"
