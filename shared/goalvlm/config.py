@@ -54,6 +54,7 @@ class GoalConfig(_Section):
     depth_percentile_high: float = 60.0
     depth_inlier_margin_m: float = 0.30
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
+    floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
     success_radius_m: float = 1.0
 
@@ -79,8 +80,8 @@ class PlanningConfig(_Section):
     turn_deg: float = 30.0
     small_turn_deg: float = 10.0
     short_term_goal_cells: int = 25  # clip, 1.25 m
-    stop_radius_m: float = 0.75  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
-    stuck_stop_radius_m: float = 0.85  # blocked this close to the goal: STOP rather than push
+    stop_radius_m: float = 0.7  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push
     collision_move_threshold_m: float = 0.05
     max_stuck_steps: int = 12
     plan_window_margin_cells: int = 40

@@ -129,6 +129,11 @@ class GoalProjector:
 
         points_cam = np.stack([(us - intr.cx) * z / intr.fx, (vs - intr.cy) * z / intr.fz, z], axis=-1)
         points = body_to_world(camera_to_body(points_cam, height, elevation), (x, y, theta))
+        # a mask bleeds onto the floor in front of an object; those pixels pull the goal towards the camera
+        # (and the agent stops short). Drop floor-height points unless the goal itself is flat (a rug, a mat).
+        above = points[:, 2] > gcfg.floor_height_m
+        if above.sum() >= 0.3 * above.size:
+            points, z = points[above], z[above]
         rows, cols = self.frame.world_to_cell(points[:, 0], points[:, 1])
         on_map = self.frame.in_bounds(rows, cols)
         if not on_map.any():
