@@ -8,7 +8,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: setup test demo bench eval lint clean
+.PHONY: setup test demo demo-local bench eval lint clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 1; }
@@ -26,7 +26,10 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/goalvlm demo --out runs/demo
+	$(BIN)/goalvlm run --agents 2 --episodes 1 --max-subtasks 2 --step-budget 200 --out runs/demo
+
+demo-local: $(STAMP)
+	$(BIN)/goalvlm demo --agents 2 --subtasks 3 --out runs/demo-local
 
 bench: $(STAMP)
 	$(BIN)/goalvlm bench --json

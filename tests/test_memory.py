@@ -102,3 +102,32 @@ def test_bad_input(encoder):
     with pytest.raises(ValueError):
         ObjectMemory.from_dict({"version": 99}, encoder)
     assert len(memory) == 0
+
+
+def test_head_noun_of_a_description_picks_the_named_object_not_the_relation():
+    class Words:
+        """Every distinct text is its own orthogonal direction: only identical texts match."""
+
+        def __init__(self):
+            self.index: dict[str, int] = {}
+
+        def encode(self, texts):
+            import numpy as np
+
+            items = [texts] if isinstance(texts, str) else texts
+            out = np.zeros((len(items), 64), np.float32)
+            for k, t in enumerate(items):
+                out[k, self.index.setdefault(t, len(self.index))] = 1.0
+            return out[0] if isinstance(texts, str) else out
+
+    from goalvlm.memory import ObjectMemory
+
+    mem = ObjectMemory(Words(), match_threshold=0.99)
+    fridge = mem.add("refrigerator", 1.0, 2.0, 0.8)
+    mem.add("washing machine", 4.0, 2.0, 0.9)
+    goal = "the small silver refrigerator next to the washing machine in the laundry room"
+    assert mem.query(goal) == []
+    assert [e.entry_id for e in mem.query_head_noun(goal)] == [fridge.entry_id]
+    mem.mark_rejected(fridge)
+    assert [e.label for e in mem.query_head_noun(goal)] == ["washing machine"]
+    assert mem.query_head_noun("the blue vase on the table") == []

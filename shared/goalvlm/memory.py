@@ -157,6 +157,25 @@ class ObjectMemory:
         hits.sort(key=lambda item: (-item[0], item[1].entry_id))
         return [e for _, e in hits]
 
+    def query_head_noun(self, goal_text: str) -> list[MemoryEntry]:
+        """Entries whose label is the object a language description names: among the labels written out in
+        the description, the one mentioned first ("the silver refrigerator next to the washing machine" ->
+        refrigerator, not washing machine). Best first by score. Approach then confirms or rejects them."""
+        text = f" {_normalise_label(goal_text)} "
+        positions = {}
+        for e in self._entries.values():
+            if e.rejected:
+                continue
+            at = text.find(f" {e.label} ")
+            if at >= 0:
+                positions.setdefault(e.label, at)
+        if not positions:
+            return []
+        head = min(positions, key=lambda label: (positions[label], -len(label)))
+        hits = [e for e in self._entries.values() if not e.rejected and e.label == head]
+        hits.sort(key=lambda e: (-e.score, e.entry_id))
+        return hits
+
     def mark_rejected(self, entry: MemoryEntry | int) -> None:
         """The approach to this entry did not confirm the goal: never offer it again."""
         entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)

@@ -188,11 +188,15 @@ class NavigationAgent:
         self._memory_look_steps = 0
         self._blacklist = []
         self._second_pass = False
+        # a new target is looked for up close again (what was seen from afar may hold it)
+        self.close_seen[:] = False
         self._approach_best = math.inf
         self._approach_stall = 0
         self.exhausted = False
         if self.memory is not None and self.cfg.policy.use_memory:
             matches = [m for m in self.memory.query(self.state.goal_text) if not m.rejected]
+            if not matches:
+                matches = self.memory.query_head_noun(self.state.goal_text)
             if matches:
                 self._memory_goal = matches[0]
                 self.state.memory_hits += 1
