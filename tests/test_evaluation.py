@@ -1,0 +1,60 @@
+"""goalvlm eval end to end on tiny budgets: results per episode, resume, reports, compare."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+from goalvlm.evaluation.cli import main as eval_main
+from goalvlm.evaluation.report import compare_table
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "run"
+    args = ["--split", "val", "--episodes", "1", "--agents", "1", "--workers", "1", "--out", str(out),
+            "--step-budget", "6", "--quiet", "--trajectory-pictures", "1"]
+    assert eval_main(args) == 0
+    return out, args
+
+
+def test_eval_writes_results_csv_report_and_pictures(run_dir):
+    out, _ = run_dir
+    results = json.loads((out / "results.json").read_text())
+    agg = results["aggregate"]
+    assert agg["num_episodes"] == 1 and agg["num_subtasks"] >= 5
+    assert 0.0 <= agg["SR"] <= 1.0 and len(agg["SR_ci95"]) == 2
+    assert results["options"]["agents"] == 1 and results["git_revision"]
+    assert "SPL" in agg["definitions"]
+    rows = list(csv.DictReader((out / "subtasks.csv").open()))
+    assert len(rows) == agg["num_subtasks"]
+    assert all(int(r["steps"]) <= 6 for r in rows)
+    report = (out / "report.md").read_text()
+    for heading in ("Main results", "Success categories", "Failure breakdown", "Per-category SR",
+                    "SR by subtask position"):
+        assert heading in report
+    assert (out / "figures" / "sr_per_category.png").stat().st_size > 0
+    episode = json.loads(next((out / "episodes").glob("*.json")).read_text())
+    assert (out / episode["trajectory_picture"]).exists()
+
+
+def test_eval_resumes_and_refuses_another_configuration(run_dir):
+    out, args = run_dir
+    first = next((out / "episodes").glob("*.json"))
+    before = first.stat().st_mtime_ns
+    more = list(args)
+    more[more.index("--episodes") + 1] = "2"
+    assert eval_main(more) == 0
+    assert first.stat().st_mtime_ns == before  # the finished episode was not run again
+    assert len(list((out / "episodes").glob("*.json"))) == 2
+    other = list(args) + ["--no-memory"]
+    assert eval_main(other) == 2  # a different configuration cannot be mixed into the same run folder
+
+
+def test_compare_prints_one_row_per_run_and_rejects_missing(run_dir, tmp_path):
+    out, _ = run_dir
+    table = compare_table([out, out])
+    assert table.count("goalvlm N=1") == 2
+    with pytest.raises(ValueError, match="no results.json"):
+        compare_table([tmp_path])
