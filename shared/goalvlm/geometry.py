@@ -102,6 +102,16 @@ class CameraIntrinsics:
         return 2.0 * math.atan(self.height / (2.0 * self.fz))
 
 
+def camera_mount(
+    camera: CameraConfig, camera_height_m: float | None = None, elevation_rad: float | None = None
+) -> tuple[float, float]:
+    """Camera height (m) and pitch (rad) for one frame: the per-frame overrides (a drone changes altitude)
+    or the configured mount."""
+    height = camera.height_m if camera_height_m is None else float(camera_height_m)
+    elevation = math.radians(camera.elevation_deg) if elevation_rad is None else float(elevation_rad)
+    return height, elevation
+
+
 def _pixel_grid(intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     u = np.arange(intr.width, dtype=np.float32)
     v = np.arange(intr.height, dtype=np.float32)

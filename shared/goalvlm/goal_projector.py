@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from goalvlm.config import GoalVLMConfig
-from goalvlm.geometry import CameraIntrinsics, MapFrame, body_to_world, camera_to_body
+from goalvlm.geometry import CameraIntrinsics, MapFrame, body_to_world, camera_mount, camera_to_body
 from goalvlm.mapping import check_depth, check_pose, valid_depth_mask
 
 REJECT_NO_DEPTH = "no_valid_depth"
@@ -113,8 +113,7 @@ class GoalProjector:
             raise ValueError(f"obstacle map must be {self.frame.shape}, got {np.shape(obstacle)}")
         x, y, theta = check_pose(pose)
         cam, gcfg = self.cfg.camera, self.cfg.goal
-        height = cam.height_m if camera_height_m is None else float(camera_height_m)
-        elevation = math.radians(cam.elevation_deg) if elevation_rad is None else float(elevation_rad)
+        height, elevation = camera_mount(cam, camera_height_m, elevation_rad)
 
         n_mask = int(mask.sum())
         if n_mask == 0:

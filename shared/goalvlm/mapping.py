@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from goalvlm.config import GoalVLMConfig
-from goalvlm.geometry import CameraIntrinsics, MapFrame, backproject, body_to_world, camera_to_body
+from goalvlm.geometry import CameraIntrinsics, MapFrame, backproject, body_to_world, camera_mount, camera_to_body
 
 OBSTACLE, EXPLORED, VISITED = 0, 1, 2
 NUM_BASE_CHANNELS = 3  # semantic channels follow from index 3
@@ -117,8 +117,7 @@ class SemanticMap:
         depth = check_depth(depth, intr)
         x, y, theta = check_pose(pose)
         cam = self.cfg.camera
-        height = cam.height_m if camera_height_m is None else float(camera_height_m)
-        elevation = math.radians(cam.elevation_deg) if elevation_rad is None else float(elevation_rad)
+        height, elevation = camera_mount(cam, camera_height_m, elevation_rad)
         sem = self._check_semantic(semantic, depth.shape)
 
         valid = valid_depth_mask(depth, cam.min_depth_m, cam.max_depth_m)

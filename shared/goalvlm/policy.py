@@ -31,8 +31,8 @@ from goalvlm.actions import Action
 from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
-from goalvlm.geometry import CameraIntrinsics, MapFrame, wrap_angle
-from goalvlm.goal_projector import GoalProjector
+from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
+from goalvlm.goal_projector import GoalObservation, GoalProjector
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
@@ -229,7 +229,7 @@ class NavigationAgent:
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
-        self._remember(detections, obs, obstacle)
+        self._remember(detections, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         self._visible_labels = sorted({d.prompt for d in detections if d.prompt != self.state.goal_text})
         confidence = self._step_confidence(best)
         self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
@@ -238,8 +238,7 @@ class NavigationAgent:
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
         """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
         intr = obs.intrinsics
-        h = self.cfg.camera.height_m if obs.camera_height_m is None else obs.camera_height_m
-        e = math.radians(self.cfg.camera.elevation_deg)
+        h, e = camera_mount(self.cfg.camera, obs.camera_height_m)
         v = (np.arange(intr.height, dtype=np.float32)[:, None] - np.float32(intr.cy)) / np.float32(intr.fz)
         depth = np.nan_to_num(obs.depth, nan=0.0, posinf=0.0)
         height = h + depth * (np.float32(math.sin(e)) - v * np.float32(math.cos(e)))
@@ -279,17 +278,22 @@ class NavigationAgent:
         self.state.detections += len(dets)
         return dets
 
-    def _remember(self, detections: list[Detection], obs: AgentObservation, obstacle: np.ndarray) -> None:
+    def _remember(self, detections: list[Detection], obs: AgentObservation, obstacle: np.ndarray,
+                  projected: dict[int, GoalObservation | None]) -> None:
+        """Store confident detections in the team memory; ``projected`` holds projections already made
+        this step (the goal's), keyed by ``id(detection)``, so no mask is projected twice."""
         if self.memory is None:
             return
         for det in detections:
             if det.score < self.cfg.goal.detection_threshold:
                 continue
-            projected = self.projector.project(det.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
-                                               camera_height_m=obs.camera_height_m)
-            if projected is None or not projected.accepted:
+            goal_obs = projected.get(id(det))
+            if goal_obs is None:
+                goal_obs = self.projector.project(det.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
+                                                  camera_height_m=obs.camera_height_m)
+            if goal_obs is None or not goal_obs.accepted:
                 continue
-            x, y = projected.centroid_world
+            x, y = goal_obs.centroid_world
             self.memory.add(det.prompt, x, y, min(1.0, float(det.score)), step=obs.step)
 
     def _step_confidence(self, best_goal: Detection | None) -> float:

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from goalvlm.config import GoalVLMConfig
-from goalvlm.geometry import CameraIntrinsics, MapFrame, backproject, camera_to_body
+from goalvlm.geometry import CameraIntrinsics, MapFrame, backproject, camera_mount, camera_to_body
 from goalvlm.mapping import Window, agent_window, check_depth, check_pose
 
 _CV_SHIFT = 4  # sub-pixel bits for cv2.fillPoly
@@ -69,8 +69,7 @@ class ValueMap:
         depth = check_depth(depth, intr)
         x, y, theta = check_pose(pose)
         cam, res = self.cfg.camera, self.frame.resolution_m
-        height = cam.height_m if camera_height_m is None else float(camera_height_m)
-        elevation = math.radians(cam.elevation_deg) if elevation_rad is None else float(elevation_rad)
+        height, elevation = camera_mount(cam, camera_height_m, elevation_rad)
         if obstacle is not None and np.shape(obstacle) != self.frame.shape:
             raise ValueError(f"obstacle map must be {self.frame.shape}, got {np.shape(obstacle)}")
         window = agent_window(self.frame, x, y, self.radius_cells)
