@@ -42,6 +42,12 @@ RUN_ENV = {
     "GOALVLM_RUNTIME_AGENT_WAIT_S": "60",
     "GOALVLM_DETECTOR__TIMEOUT_S": "20",
     "GOALVLM_REASONER__TIMEOUT_S": "20",
+    # lockstep must not depend on how loaded the machine is: every timing fallback far beyond a slow step
+    # (a dead process is noticed from its liveliness token, not from these)
+    "GOALVLM_RUNTIME_FUSION_WAIT_S": "30",
+    "GOALVLM_RUNTIME_ASSIGNMENT_WAIT_S": "30",
+    "GOALVLM_RUNTIME_ALLOCATION_WINDOW_S": "25",
+    "GOALVLM_RUNTIME_STEP_TIMEOUT_S": "60",
 }
 
 
@@ -166,7 +172,11 @@ def test_two_agent_episode_completes_is_deterministic_and_drops_malformed_messag
             run.close()
         assert all(a["steps"] > 0 and a["fusion_timeouts"] == 0 for a in agents), agents
         assert sum(a["broker_allocations"] for a in agents) > 0 and fusion["allocations"] > 0
-        assert all(a["solo_allocations"] == 0 for a in agents)
+        assert all(a["solo_allocations"] == 0 and a["assignment_timeouts"] == 0 for a in agents), agents
+        assert fusion["partial_allocations"] == 0, fusion
+        assert all(not a["degraded_steps"] for a in agents), agents  # no detector or reasoner answer missed
+        record = json.loads(next((run.out / "episodes").glob("*.json")).read_text())
+        assert record["missing_commands"] == 0
         rows = results[-1][0]
         assert len(rows) == 2 and all(int(r["steps"]) <= BUDGET for r in rows)
         assert all(r["stop_reason"] in ("stop", "budget") and r["num_agents"] == "2" for r in rows)
@@ -175,8 +185,7 @@ def test_two_agent_episode_completes_is_deterministic_and_drops_malformed_messag
             summary = json.loads((out / "results.json").read_text())
             assert summary["metrics"]["subtasks"] == 2 and 0.0 <= summary["metrics"]["SR"] <= 1.0
             assert list((out / "trajectories").glob("*.png"))
-            record = json.loads(next((out / "episodes").glob("*.json")).read_text())
-            assert record["missing_commands"] == 0 and record["runtime"] == "distributed"
+            assert record["runtime"] == "distributed"
     (rows_a, steps_a), (rows_b, steps_b) = results
     assert rows_a == rows_b
     assert [s["poses"] for s in steps_a] == [s["poses"] for s in steps_b]
@@ -211,7 +220,8 @@ def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path)
         with run.cond:
             at_kill = max(r.step for r in run.steps if r.status == "step")
         run.wait_step(at_kill + 3)  # the agents go on alone
-        solo = [run.diag("agent", i)["solo_allocations"] for i in (0, 1)]
+        alone = [run.diag("agent", i) for i in (0, 1)]
+        assert not any(a["fusion_alive"] for a in alone), alone
         fusion = run.station.start("fusion", "fusion")
         run.station.wait_ready(fusion, 60)
         run.wait_mission(mission)
@@ -219,8 +229,8 @@ def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path)
         assert fused is not None and fused.contributors == [0, 1]  # both resynchronised with full maps
         assert (fused.channels[1] > 0).sum() > 500
         agents = [run.diag("agent", i) for i in (0, 1)]
-        assert all(a["steps"] >= 5 for a in agents)
-        assert sum(solo) >= 0 and all(a["solo_allocations"] >= s for a, s in zip(agents, solo, strict=True))
+        assert all(a["steps"] >= 5 and a["fusion_alive"] for a in agents), agents
+        assert all(a["steps"] > b["steps"] for a, b in zip(agents, alone, strict=True))
         assert len(run.rows()) == 2
     finally:
         run.close()

@@ -191,3 +191,10 @@ def test_bad_requests_raise_clear_errors(detector):
     with pytest.raises(ValueError):
         detector.detect(None, ["bed"], 0.3, GroundTruth(gt.instance_ids.astype(float), gt.instances))
     assert detector.detect(None, [], 0.3, gt) == []
+
+
+def test_warmup_loads_the_text_encoder_before_the_first_request():
+    det = SimDetector()
+    assert det._encoder is None  # construction stays cheap
+    det.warmup()
+    assert det._encoder is not None

@@ -82,7 +82,8 @@ class AgentService:
         self.last_seq = 0
         self.degraded: set[str] = set()
         self.stats = {"steps": 0, "fusion_timeouts": 0, "broker_allocations": 0, "solo_allocations": 0,
-                      "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0}
+                      "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0,
+                      "degraded_steps": {}}  # component -> steps it was degraded (detector, reasoner)
         self.obs_box = None
 
     # ------------------------------------------------------------------ wiring
@@ -103,7 +104,8 @@ class AgentService:
     def status(self) -> dict[str, Any]:
         with self.cond:
             task = None if self.task is None else {"episode_id": self.task.episode_id, "index": self.task.index}
-            return {"agent_id": self.agent_id, "task": task, "fusion_alive": self.fusion_alive, **self.stats}
+            return {"agent_id": self.agent_id, "task": task, "fusion_alive": self.fusion_alive, **self.stats,
+                    "degraded_steps": dict(self.stats["degraded_steps"])}
 
     def _on_fused(self, msg: FusedMap, key: str) -> None:
         with self.cond:
@@ -185,16 +187,18 @@ class AgentService:
 
     def _fused_of(self, seq: int) -> bool:
         f = self.fused
-        return (f is not None and f.contributor_seqs.get(self.agent_id, -1) >= seq
-                and min(f.contributor_seqs.values()) >= seq)
+        return (f is not None and f.complete_seq is not None and f.complete_seq >= seq
+                and f.contributor_seqs.get(self.agent_id, -1) >= seq)
 
-    def _await_assignment(self, proposal: Proposal, mark: int):
+    def _await_assignment(self, proposal: Proposal, seq: int, mark: int):
         same = 10.0
         deadline = time.monotonic() + self.rt.assignment_wait_s
         with self.cond:
             while self.fusion_alive and time.monotonic() < deadline:
                 for number, a in self.assignments:
-                    entry = a.for_agent(self.agent_id) if number > mark else None
+                    # only the answer to this step's request (a late answer to an older one is not it)
+                    answers = number > mark and (a.seq is None or a.seq == seq)
+                    entry = a.for_agent(self.agent_id) if answers else None
                     if entry is not None:
                         pick = match_assignment(proposal, entry, same)
                         if pick is not None:
@@ -233,12 +237,13 @@ class AgentService:
         with self.cond:
             mark = self.assignment_count
         self.node.publish(key_frontier_utilities(self.node.mission, self.agent_id),
-                          utilities_message(self.agent_id, seq, proposal, self.frame, obs.pose))
+                          utilities_message(self.agent_id, seq, proposal, self.frame, obs.pose,
+                                            heading=None if need else p.target))
         if proposal is not None:
             if not proposal.frontiers:
                 p.assign(None)
             else:
-                pick = self._await_assignment(proposal, mark) if self.fusion_alive else None
+                pick = self._await_assignment(proposal, seq, mark) if self.fusion_alive else None
                 if pick is None:
                     pick = self._choose_alone(proposal)
                     self.stats["solo_allocations"] += 1
@@ -247,6 +252,8 @@ class AgentService:
                 p.assign(*pick)
         action = p.act(view)
         self.stats["steps"] += 1
+        for component in p.state.degraded:
+            self.stats["degraded_steps"][component] = self.stats["degraded_steps"].get(component, 0) + 1
         self._publish_state(seq)
         cmd = Command(agent_id=self.agent_id, seq=seq, action=action)
         self.node.publish(key_cmd(self.node.mission, self.agent_id), cmd)

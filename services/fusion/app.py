@@ -41,7 +41,7 @@ from goalvlm.messages import (
     Task,
 )
 from goalvlm.policy import allocate_team
-from goalvlm.runtime.exchange import apply_update, channel_names, held_frontiers, proposal_from_message
+from goalvlm.runtime.exchange import apply_update, batch_held_frontiers, channel_names, proposal_from_message
 from goalvlm.runtime.settings import RuntimeSettings
 
 from services.common.bus_service import (
@@ -82,6 +82,7 @@ class FusionBroker:
         self.latest: FusedMap | None = None
         self.published = 0
         self.allocations = 0
+        self.partial_allocations = 0  # batches allocated before every live agent's request came
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
@@ -99,6 +100,7 @@ class FusionBroker:
         with self.cond:
             return {"live_agents": sorted(self.live), "contributors": sorted(self.maps), "version": self.version,
                     "published": self.published, "allocations": self.allocations,
+                    "partial_allocations": self.partial_allocations,
                     "seqs": {str(k): v for k, v in self.seqs.items()}}
 
     # ------------------------------------------------------------------ callbacks (short: store and notify)
@@ -170,11 +172,13 @@ class FusionBroker:
         if not grids:
             return None
         fused = fuse_maps(grids) if len(grids) > 1 else grids[0]
+        seqs = {a: self.seqs[a] for a in contributors if a in self.seqs}
+        complete = bool(seqs) and all(a in seqs for a in self.live)
         self.version += 1
         return FusedMap(version=self.version, resolution_m=self.res, channel_names=channel_names(fused.shape[0]),
                         channels=compact(fused), contributors=contributors,
                         agent_poses={a: self.poses[a] for a in contributors if a in self.poses},
-                        contributor_seqs={a: self.seqs[a] for a in contributors if a in self.seqs})
+                        contributor_seqs=seqs, complete_seq=min(seqs.values()) if complete else None)
 
     def snapshot(self) -> FusedMap | None:
         with self.cond:
@@ -223,7 +227,8 @@ class FusionBroker:
         if not asking:
             return
         proposals = [proposal_from_message(m) for m in asking]
-        held = held_frontiers({a: s for a, s in self.states.items() if a in self.live}, {m.agent_id for m in asking})
+        held = batch_held_frontiers(batch, self.states, self.live)
+        partial = not self.live <= set(batch)
         radius = self.cfg.coordination.neighbour_radius_m / self.res
         picks = allocate_team(proposals, held, self.cfg.coordination.allocation, radius)
         rows = []
@@ -236,8 +241,9 @@ class FusionBroker:
                                          waypoint=frontier.waypoint, world_xy=world, utility=float(utility)))
         self.assignment_version += 1
         self.allocations += 1
-        self.node.publish(key_assignment(self.node.mission), Assignment(version=self.assignment_version,
-                                                                        assignments=rows))
+        self.partial_allocations += partial
+        self.node.publish(key_assignment(self.node.mission), Assignment(
+            version=self.assignment_version, seq=seq, partial=partial, assignments=rows))
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event) -> None:

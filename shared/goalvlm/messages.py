@@ -551,7 +551,7 @@ class FusedMap(Message):
     """The max-fused map of all agents (fusion -> agents; also served on a queryable)."""
 
     KIND: ClassVar[str] = "fused_map"
-    VERSION: ClassVar[int] = 2  # v2: contributor_seqs
+    VERSION: ClassVar[int] = 3  # v2: contributor_seqs; v3: complete_seq
 
     version: int = Field(ge=0)  # grows by one per published fusion
     timestamp: float = Field(default_factory=time.time)
@@ -563,6 +563,10 @@ class FusedMap(Message):
     # the seq of the latest map update of every contributor that is in it: an agent in lockstep waits
     # for the fused map of its own step (every contributor at >= its seq)
     contributor_seqs: dict[int, int] = Field(default_factory=dict)
+    # the step up to which it is complete: every agent the broker counts as live is a contributor at this
+    # seq or later (None: some live agent's map is missing). A map with only the agents heard so far is
+    # not "this step's fusion" even when their seqs are current.
+    complete_seq: int | None = Field(default=None, ge=0)
 
     @model_validator(mode="after")
     def _channels_named(self) -> FusedMap:
@@ -575,12 +579,18 @@ class FrontierUtilities(Message):
     """One agent's scored frontiers for the allocation (agent -> fusion)."""
 
     KIND: ClassVar[str] = "frontier_utilities"
+    VERSION: ClassVar[int] = 2  # v2: heading_to, heading_frontier_id
 
     agent_id: int = Field(ge=0)
     seq: int = Field(ge=0)
     timestamp: float = Field(default_factory=time.time)
     pose: Pose2D | None = None
     frontiers: list[FrontierUtility] = Field(default_factory=list)
+    # the frontier the agent keeps heading to when it asks for none (its waypoint cell): the broker holds it
+    # out of this step's allocation from the request itself, not from a state message that may be one step
+    # older or newer depending on timing
+    heading_to: Cell | None = None
+    heading_frontier_id: int | None = None
 
 
 class AssignedFrontier(_Part):
@@ -595,9 +605,12 @@ class Assignment(Message):
     """Result of the sequential greedy allocation (fusion -> agents). An agent absent from the list has none."""
 
     KIND: ClassVar[str] = "assignment"
+    VERSION: ClassVar[int] = 2  # v2: seq, partial
 
     version: int = Field(ge=0)
     timestamp: float = Field(default_factory=time.time)
+    seq: int | None = Field(default=None, ge=0)  # the step of the requests it answers
+    partial: bool = False  # allocated without every live agent's request (a straggler timed out)
     assignments: list[AssignedFrontier] = Field(default_factory=list)
 
     @field_validator("assignments")

@@ -314,6 +314,11 @@ class NavigationAgent:
         return float(np.clip(max(det, result.gate), 0.0, 1.0))
 
     # ------------------------------------------------------------------ phase 2
+    @property
+    def target(self) -> Frontier | None:
+        """The frontier the agent is heading to (after ``needs_frontier``: the one the team must hold out)."""
+        return self._target
+
     def needs_frontier(self) -> bool:
         if self.state.mode != Mode.EXPLORE or self._approach_target() is not None:
             return False
@@ -671,7 +676,7 @@ class Team:
 
     def _allocate(self, needing: list[NavigationAgent]) -> None:
         proposals = [a.propose(self.fused) for a in needing]
-        held = [a._target for a in self.agents if a not in needing and a._target is not None]
+        held = [a.target for a in self.agents if a not in needing and a.target is not None]
         cfg = needing[0].cfg
         picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
         for agent, (frontier, utility) in zip(needing, picks, strict=True):

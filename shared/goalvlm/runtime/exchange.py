@@ -66,8 +66,9 @@ def proposal_from_message(msg: FrontierUtilities) -> Proposal:
 
 
 def utilities_message(agent_id: int, seq: int, proposal: Proposal | None, frame: MapFrame,
-                      pose: Pose2D | None) -> FrontierUtilities:
-    """The agent's request for this step; ``proposal=None`` (or no frontier) says it needs none."""
+                      pose: Pose2D | None, heading: Frontier | None = None) -> FrontierUtilities:
+    """The agent's request for this step; ``proposal=None`` (or no frontier) says it needs none, and
+    ``heading`` is then the frontier it keeps (held out of the others' allocation)."""
     rows = []
     if proposal is not None:
         for f, u in zip(proposal.frontiers, proposal.utilities, strict=True):
@@ -75,21 +76,33 @@ def utilities_message(agent_id: int, seq: int, proposal: Proposal | None, frame:
             waypoint = (int(f.waypoint[0]), int(f.waypoint[1]))
             rows.append(FrontierUtility(frontier_id=int(f.frontier_id), waypoint=waypoint,
                                         world_xy=(float(x), float(y)), utility=float(np.clip(u, -1e6, 1e6))))
-    return FrontierUtilities(agent_id=agent_id, seq=seq, pose=pose, frontiers=rows)
+    heading_to = None if heading is None else (int(heading.waypoint[0]), int(heading.waypoint[1]))
+    return FrontierUtilities(agent_id=agent_id, seq=seq, pose=pose, frontiers=rows, heading_to=heading_to,
+                             heading_frontier_id=None if heading is None else int(heading.frontier_id))
+
+
+def _held(frontier_id: int | None, cell: tuple[int, int]) -> Frontier:
+    r, c = int(cell[0]), int(cell[1])
+    return Frontier(frontier_id=-1 if frontier_id is None else int(frontier_id),
+                    cells=np.array([[r, c]], dtype=np.int64), size=1, centroid=(float(r), float(c)),
+                    waypoint=(r, c), distance_m=math.nan, priority=0.0)
 
 
 def held_frontiers(states: dict[int, AgentState], exclude: set[int]) -> list[Frontier]:
     """The frontiers other agents are heading to, from their latest states."""
-    held = []
-    for aid in sorted(states):
-        s = states[aid]
-        if aid in exclude or s.waypoint is None:
-            continue
-        r, c = s.waypoint
-        held.append(Frontier(frontier_id=-1 if s.frontier_id is None else s.frontier_id,
-                             cells=np.array([[r, c]], dtype=np.int64), size=1, centroid=(float(r), float(c)),
-                             waypoint=(int(r), int(c)), distance_m=math.nan, priority=0.0))
-    return held
+    return [_held(states[aid].frontier_id, states[aid].waypoint) for aid in sorted(states)
+            if aid not in exclude and states[aid].waypoint is not None]
+
+
+def batch_held_frontiers(batch: dict[int, FrontierUtilities], states: dict[int, AgentState],
+                         live: set[int]) -> list[Frontier]:
+    """The frontiers held out of one step's allocation, as the in-process ``Team`` holds them: what every
+    live agent that asks for none said in this step's request it keeps heading to; for a live agent whose
+    request is missing (a straggler), its latest state."""
+    held = [_held(m.heading_frontier_id, m.heading_to) for aid, m in sorted(batch.items())
+            if aid in live and not m.frontiers and m.heading_to is not None]
+    stragglers = {a: s for a, s in states.items() if a in live and a not in batch}
+    return held + held_frontiers(stragglers, set())
 
 
 def match_assignment(proposal: Proposal, assigned: AssignedFrontier,

@@ -169,6 +169,11 @@ class SimDetector:
             self._encoder = get_text_encoder()  # loaded on first use: construction stays cheap
         return self._encoder
 
+    def warmup(self) -> None:
+        """Load the text encoder now (seconds of torch start-up), so a server is ready only when its first
+        answer comes as fast as the others, and a client's first request does not time out."""
+        self.encoder.encode(["chair"])
+
     # -- helpers -------------------------------------------------------------------------------------------
     def _visible(self, gt: GroundTruth) -> list[_Visible]:
         ids = gt.instance_ids

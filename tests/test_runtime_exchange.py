@@ -1,0 +1,74 @@
+"""The pure conversions between the policy and the bus messages of the distributed runtime."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from goalvlm.config import MappingConfig
+from goalvlm.frontiers import Frontier
+from goalvlm.geometry import MapFrame
+from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, MapUpdate
+from goalvlm.policy import Proposal
+from goalvlm.runtime.exchange import (
+    apply_update,
+    batch_held_frontiers,
+    map_update,
+    match_assignment,
+    proposal_from_message,
+    utilities_message,
+)
+
+
+def _frontier(fid: int, r: int, c: int) -> Frontier:
+    return Frontier(frontier_id=fid, cells=np.array([[r, c]]), size=1, centroid=(float(r), float(c)),
+                    waypoint=(r, c), distance_m=1.0, priority=0.0)
+
+
+def _state(aid: int, waypoint: tuple[int, int] | None) -> AgentState:
+    return AgentState(agent_id=aid, seq=3, pose=(0.0, 0.0, 0.0), mode="exploring", frontier_id=9, waypoint=waypoint)
+
+
+def test_map_updates_rebuild_the_agents_map_on_the_broker():
+    rng = np.random.default_rng(0)
+    maps: dict[int, np.ndarray] = {}
+    first = (rng.random((4, 40, 40)) > 0.8).astype(np.float32)
+    update = MapUpdate.model_validate(map_update(2, 0, first, None, 0.05).model_dump())
+    assert update.full
+    np.testing.assert_array_equal(apply_update(maps, update), first)
+    second = first.copy()
+    second[1, 10:14, 20:22] = 1.0
+    delta = map_update(2, 1, second, first, 0.05)
+    assert not delta.full and delta.channels.shape[1:] == (4, 2)
+    np.testing.assert_array_equal(apply_update(maps, delta), second)
+    same = map_update(2, 2, second, second, 0.05)  # nothing changed: an empty window still reports the step
+    assert same.window == (0, 0, 0, 0) and same.seq == 2
+    np.testing.assert_array_equal(apply_update(maps, same), second)
+
+
+def test_batch_held_frontiers_come_from_this_steps_requests_not_from_later_states():
+    frame = MapFrame.from_config(MappingConfig())
+    asking = utilities_message(0, 7, Proposal(0, [_frontier(1, 50, 50)], np.array([0.5])), frame, None)
+    keeping = utilities_message(1, 7, None, frame, None, heading=_frontier(4, 80, 20))
+    idle = utilities_message(2, 7, None, frame, None)
+    # agent 1's state already says step 8 (it acted without waiting): its request of step 7 counts
+    states = {1: _state(1, (5, 5)), 3: _state(3, (60, 60)), 4: _state(4, (70, 70))}
+    held = batch_held_frontiers({0: asking, 1: keeping, 2: idle}, states, live={0, 1, 2, 3})
+    # agent 3 is live but its request is missing: its latest state; agent 4 is not live
+    assert [(f.frontier_id, f.waypoint) for f in held] == [(4, (80, 20)), (9, (60, 60))]
+    msg = FrontierUtilities.model_validate(keeping.model_dump())
+    assert msg.heading_to == (80, 20) and msg.heading_frontier_id == 4 and msg.frontiers == []
+
+
+def test_an_assignment_maps_back_to_the_agents_own_frontier_or_to_none():
+    frame = MapFrame.from_config(MappingConfig())
+    proposal = Proposal(0, [_frontier(1, 50, 50), _frontier(2, 100, 30)], np.array([0.2, 0.9]))
+    again = proposal_from_message(utilities_message(0, 1, proposal, frame, None))
+    assert [f.waypoint for f in again.frontiers] == [(50, 50), (100, 30)]
+    np.testing.assert_allclose(again.utilities, [0.2, 0.9])
+    exact = match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=2, waypoint=(100, 30)))
+    assert exact is not None and exact[0].frontier_id == 2 and math.isclose(exact[1], 0.9)
+    # a nearby duplicate another agent proposed: head for the broker's waypoint, keep the own frontier id
+    near = match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=7, waypoint=(53, 54), utility=0.4))
+    assert near is not None and near[0].frontier_id == 1 and near[0].waypoint == (53, 54) and near[1] == 0.4
+    assert match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=3, waypoint=(200, 200))) is None
