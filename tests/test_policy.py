@@ -173,3 +173,45 @@ def test_unknown_policy_is_refused():
     cfg = small_cfg("frontier-magic")
     with pytest.raises(ValueError, match="unknown policy"):
         NavigationAgent(cfg)
+
+
+class DescribedGoalDetector(GoalBoxDetector):
+    """Scores the goal box for a description and for its head noun, like an open-vocabulary detector."""
+
+    def __init__(self, goal_id: int, description_score: float, head_score: float = 0.9):
+        super().__init__(goal_id)
+        self.description_score, self.head_score = description_score, head_score
+        self.prompts: list[str] = []
+
+    def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+        self.prompts = list(prompts)
+        mask = self.ids == self.goal_id
+        rows, cols = np.nonzero(mask)
+        box = (int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1)
+        scores = {DESCRIPTION: self.description_score, "refrigerator": self.head_score}
+        return [Detection(prompt=p, score=scores[p], box=box, mask=mask) for p in prompts if p in scores]
+
+
+DESCRIPTION = "the large silver refrigerator next to the window in the kitchen"
+
+
+@pytest.mark.parametrize("description_score, confirmed", [(0.89, True), (0.80, False)])
+def test_a_description_goal_counts_only_where_its_attributes_fit(description_score, confirmed):
+    """Another refrigerator scores lower for the description than for "refrigerator" on the same mask."""
+    cfg = small_cfg()
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
+    det = DescribedGoalDetector(len(world_boxes()), description_score)
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask(DESCRIPTION)
+    for _ in range(3):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    assert det.prompts[:2] == [DESCRIPTION, "refrigerator"]
+    assert (agent.projector.confirmed is not None) == confirmed
+    if not confirmed:
+        assert agent.state.goal_rejections == {"attributes do not fit": 3}
+    # a bare category goal is not verified: nothing else is prompted
+    agent.start_subtask("refrigerator")
+    obs, det.ids = world.observe(0)
+    agent.perceive(obs)
+    assert det.prompts == ["refrigerator"]

@@ -57,6 +57,12 @@ class GoalConfig(_Section):
     floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
     success_radius_m: float = 1.0
+    # a description goal ("the small grey rug next to the bed") is also prompted by its head noun ("rug"): a
+    # goal detection counts only where the head noun is detected on the same mask and the description
+    # scores at least this fraction of it -- the other rugs score visibly lower for the description
+    verify_descriptions: bool = True
+    description_score_ratio: float = Field(0.97, gt=0, le=1)
+    description_mask_iou: float = Field(0.5, gt=0, le=1)
 
 
 class ValueMapConfig(_Section):

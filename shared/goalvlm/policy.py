@@ -33,6 +33,7 @@ from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import GoalObservation, GoalProjector
+from goalvlm.language import head_noun, is_description
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
@@ -89,6 +90,7 @@ class AgentState:
     detections: int = 0
     memory_hits: int = 0
     goal_detections: int = 0  # frames with a detection of the goal above the threshold (this subtask)
+    collision_resets: int = 0  # times the agent forgot its bump marks because no frontier was reachable
     goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
 
@@ -146,6 +148,7 @@ class NavigationAgent:
         self._steps_since_replan = 0
         self._no_frontier_steps = 0
         self._memory_goal: MemoryEntry | None = None
+        self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._memory_look_steps = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
@@ -177,6 +180,8 @@ class NavigationAgent:
         self.state.why = "new subtask"
         self.state.goal_detections = 0
         self.state.goal_rejections = {}
+        verify = self.cfg.goal.verify_descriptions and is_description(goal_text)
+        self._goal_head = head_noun(goal_text) if verify else None
         self.projector.reset()
         self.value_map.reset()  # the value map is goal-specific: c_t scored this goal's plausibility
         self.controller.reset(clear_collisions=False)
@@ -213,7 +218,7 @@ class NavigationAgent:
         self.trail[r, c] = True
         self._mark_seen_free_space(obs)
         detections = self._detect(obs)
-        goal_dets = [d for d in detections if d.prompt == self.state.goal_text]
+        goal_dets = self._verified([d for d in detections if d.prompt == self.state.goal_text], detections)
         best = max(goal_dets, key=lambda d: d.score, default=None)
         obstacle = self.map.grid[TALL] > 0.5
         goal_obs = None
@@ -229,8 +234,11 @@ class NavigationAgent:
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
-        self._remember(detections, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
-        self._visible_labels = sorted({d.prompt for d in detections if d.prompt != self.state.goal_text})
+        unverified = {id(d) for d in detections if d.prompt == self.state.goal_text} - {id(d) for d in goal_dets}
+        self._remember([d for d in detections if id(d) not in unverified], obs, obstacle,
+                       projected={id(best): goal_obs} if best is not None else {})
+        self._visible_labels = sorted({d.prompt for d in detections
+                                       if d.prompt not in (self.state.goal_text, self._goal_head)})
         confidence = self._step_confidence(best)
         self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
                               camera_height_m=obs.camera_height_m)
@@ -263,12 +271,36 @@ class NavigationAgent:
         near = np.hypot(cx - x, cy - y) <= self.cfg.policy.close_range_m
         self.close_seen[rows[near] + r0, cols[near] + c0] = True
 
+    def _verified(self, goal_dets: list[Detection], detections: list[Detection]) -> list[Detection]:
+        """The goal detections of a description goal that name this very instance: its head noun is
+        detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
+        (size, distance) scales both scores alike, so their ratio measures how well the attributes fit."""
+        head = self._goal_head
+        if head is None or not goal_dets:
+            return goal_dets
+        g = self.cfg.goal
+        heads = [d for d in detections if d.prompt == head]
+        kept = []
+        for det in goal_dets:
+            match = max(heads, key=lambda h: _mask_iou(det.mask, h.mask), default=None)
+            if match is None or _mask_iou(det.mask, match.mask) < g.description_mask_iou:
+                reason = "head noun not detected"
+            elif det.score < g.description_score_ratio * match.score:
+                reason = "attributes do not fit"
+            else:
+                kept.append(det)
+                continue
+            self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
+        return kept
+
     def _detect(self, obs: AgentObservation) -> list[Detection]:
         if self.detector is None or obs.rgb is None:
             return []
         prompts = [self.state.goal_text]
+        if self._goal_head is not None:
+            prompts.append(self._goal_head)
         if self.memory is not None:
-            prompts += [p for p in self.cfg.policy.landmark_vocabulary if p != self.state.goal_text]
+            prompts += [p for p in self.cfg.policy.landmark_vocabulary if p not in prompts]
         try:
             dets = self.detector.detect(obs.rgb, prompts, self.cfg.goal.detection_threshold, obs.ground_truth)
         except BackendUnavailable as exc:
@@ -350,22 +382,13 @@ class NavigationAgent:
         self._fused = fused
         if self._team_close_seen is None:
             self._team_close_seen = self.close_seen
-        agent_cell = self._agent_cell()
-        obstacle = fused[OBSTACLE] > 0.5
-        explored = fused[EXPLORED] > 0.5
-        trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
-                               self.controller.collision)
-        trav[agent_cell] = True
-        # extract_frontiers marches the agent's distance field over the explored box only (fast)
-        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
-                                      max_candidates=0)
-        frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
-        if not frontiers and self._team_close_seen is not None:
-            # the map has no frontier left but the goal was not found: cover what was only seen from afar
-            close = self._team_close_seen & explored
-            frontiers = extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav, None, self.res,
-                                          max_candidates=0)
-            frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][: self.cfg.frontiers.max_candidates]
+        frontiers = self._candidate_frontiers(fused)
+        if not frontiers and self.controller.collision.any():
+            # nothing reachable: the agent may be boxed in by its own bump marks (a teammate it bumped into
+            # has moved on since); forget them and look again before calling the map exhausted
+            self.controller.collision[:] = False
+            self.state.collision_resets += 1
+            frontiers = self._candidate_frontiers(fused)
         if not frontiers:
             self._last_proposal = None
             return Proposal(self.agent_id, [], np.zeros(0))
@@ -379,6 +402,26 @@ class NavigationAgent:
             proposal = self._goalvlm_utilities(frontiers)
         self._last_proposal = proposal
         return proposal
+
+    def _candidate_frontiers(self, fused: np.ndarray) -> list[Frontier]:
+        agent_cell = self._agent_cell()
+        obstacle = fused[OBSTACLE] > 0.5
+        explored = fused[EXPLORED] > 0.5
+        trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
+                               self.controller.collision)
+        trav[agent_cell] = True
+        limit = self.cfg.frontiers.max_candidates
+        # extract_frontiers marches the agent's distance field over the explored box only (fast)
+        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
+                                      max_candidates=0)
+        frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][:limit]
+        if not frontiers and self._team_close_seen is not None:
+            # the map has no frontier left but the goal was not found: cover what was only seen from afar
+            close = self._team_close_seen & explored
+            frontiers = extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav, None, self.res,
+                                          max_candidates=0)
+            frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][:limit]
+        return frontiers
 
     def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
@@ -681,6 +724,13 @@ class Team:
         picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
         for agent, (frontier, utility) in zip(needing, picks, strict=True):
             agent.assign(frontier, utility)
+
+
+def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    if a.shape != b.shape:
+        return 0.0
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
 
 
 def allocate_team(

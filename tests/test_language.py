@@ -1,0 +1,23 @@
+import pytest
+from goalvlm.language import head_noun, is_description
+
+
+@pytest.mark.parametrize("goal, head", [
+    ("the small light blue cushion on the armchair in the living room", "cushion"),
+    ("the large silver cooking pot on the kitchen counter in the kitchen", "cooking pot"),
+    ("the small natural wood coffee table next to the sofa in the living room", "coffee table"),
+    ("the white shoes against the wall in the bedroom", "shoes"),
+    ("the small dark brown kitchen counter next to the window in the kitchen", "kitchen counter"),
+    ("a red mug in front of the microwave", "mug"),
+    ("Light switch", "light switch"),  # "light" is a tone only in front of a colour
+    ("tv stand", "tv stand"),
+    ("the black", "black"),  # a modifier alone is kept: never an empty prompt
+])
+def test_head_noun_is_the_object_the_goal_names(goal, head):
+    assert head_noun(goal) == head
+
+
+def test_bare_categories_are_not_descriptions():
+    assert not is_description("Coffee  table")
+    assert is_description("the green lawn mower next to the refrigerator in the garage")
+    assert is_description("small mug")
