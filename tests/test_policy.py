@@ -206,12 +206,42 @@ def test_a_description_goal_counts_only_where_its_attributes_fit(description_sco
     for _ in range(3):
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
-    assert det.prompts[:2] == [DESCRIPTION, "refrigerator"]
+    assert det.prompts[:2] == [DESCRIPTION, "refrigerator"] and det.prompts.count("refrigerator") == 1
     assert (agent.projector.confirmed is not None) == confirmed
     if not confirmed:
         assert agent.state.goal_rejections == {"attributes do not fit": 3}
-    # a bare category goal is not verified: nothing else is prompted
+    # a bare category goal has no head noun to check: only the goal and the landmarks are prompted
     agent.start_subtask("refrigerator")
     obs, det.ids = world.observe(0)
     agent.perceive(obs)
-    assert det.prompts == ["refrigerator"]
+    assert det.prompts == ["refrigerator", *[p for p in cfg.policy.landmark_vocabulary if p != "refrigerator"]]
+
+
+def test_a_goal_detection_that_another_landmark_explains_better_is_dropped():
+    """Asked for a bathroom sink, the agent sees a kitchen sink: "kitchen sink" scores the mask higher."""
+    cfg = small_cfg()
+    cfg.policy.landmark_vocabulary = ["kitchen sink", "sink"]
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
+
+    class SinkDetector(GoalBoxDetector):
+        scores = {"bathroom sink": 0.7, "kitchen sink": 0.95, "sink": 0.97}
+
+        def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+            mask = self.ids == self.goal_id
+            return [Detection(prompt=p, score=self.scores[p], box=(0, 0, 1, 1), mask=mask) for p in prompts]
+
+    det = SinkDetector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask("bathroom sink")
+    for _ in range(3):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    # "sink" is a broader name of the goal, not a rival; "kitchen sink" is one
+    assert agent.projector.confirmed is None
+    assert agent.state.goal_rejections == {"looks more like kitchen sink": 3}
+    SinkDetector.scores = {"bathroom sink": 0.9, "kitchen sink": 0.95, "sink": 0.97}  # 0.95 x 0.9 < 0.9
+    agent.start_subtask("bathroom sink")
+    for _ in range(3):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    assert agent.projector.confirmed is not None

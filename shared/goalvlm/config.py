@@ -63,6 +63,11 @@ class GoalConfig(_Section):
     verify_descriptions: bool = True
     description_score_ratio: float = Field(0.97, gt=0, le=1)
     description_mask_iou: float = Field(0.5, gt=0, le=1)
+    # open-vocabulary classification: a goal detection is dropped when another landmark prompt (neither a
+    # broader nor a narrower name of the goal) scores the same mask so much higher that score x ratio still
+    # beats the goal's -- the kitchen sink seen when asked for a bathroom sink
+    reject_competitors: bool = True
+    competitor_ratio: float = Field(0.9, gt=0, le=1)
 
 
 class ValueMapConfig(_Section):
@@ -99,10 +104,19 @@ class PolicyConfig(_Section):
     replan_period_steps: int = 10
     use_reasoning: bool = True
     use_memory: bool = True
+    # prompted every step besides the goal: what is seen goes into the object memory (a later target may
+    # be one of them), describes frontiers to the reasoner, and competes with the goal for a mask (see
+    # GoalConfig.competitor_ratio). Common household objects; shorten it for a slow detector.
     landmark_vocabulary: list[str] = Field(
         default_factory=lambda: [
-            "refrigerator", "stove", "sink", "bed", "sofa", "toilet", "bathtub", "tv", "table",
-            "desk", "washing machine", "car",
+            "refrigerator", "stove", "oven", "microwave", "dishwasher", "kitchen sink", "kitchen counter",
+            "bathroom sink", "toilet", "bathtub", "shower", "mirror", "towel", "washing machine",
+            "bed", "nightstand", "dresser", "wardrobe", "sofa", "armchair", "chair", "office chair", "stool",
+            "coffee table", "dining table", "side table", "desk", "bookshelf", "shelf", "cabinet",
+            "tv", "tv stand", "computer monitor", "keyboard", "speaker", "lamp", "floor lamp", "ceiling light",
+            "rug", "curtain", "cushion", "potted plant", "picture", "photo frame", "clock", "vase", "book",
+            "trash can", "laundry basket", "box", "suitcase", "shoes", "radiator", "air conditioner", "fan",
+            "mug", "bottle", "bowl", "cooking pot", "kettle", "car", "bicycle", "ladder", "toolbox",
         ]
     )
     memory_match_threshold: float = 0.80

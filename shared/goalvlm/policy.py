@@ -235,8 +235,9 @@ class NavigationAgent:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
         unverified = {id(d) for d in detections if d.prompt == self.state.goal_text} - {id(d) for d in goal_dets}
-        self._remember([d for d in detections if id(d) not in unverified], obs, obstacle,
-                       projected={id(best): goal_obs} if best is not None else {})
+        named = _best_label_per_mask([d for d in detections if id(d) not in unverified],
+                                     self.cfg.goal.description_mask_iou)
+        self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         self._visible_labels = sorted({d.prompt for d in detections
                                        if d.prompt not in (self.state.goal_text, self._goal_head)})
         confidence = self._step_confidence(best)
@@ -275,22 +276,34 @@ class NavigationAgent:
         """The goal detections of a description goal that name this very instance: its head noun is
         detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
         (size, distance) scales both scores alike, so their ratio measures how well the attributes fit."""
-        head = self._goal_head
-        if head is None or not goal_dets:
+        if not goal_dets:
             return goal_dets
         g = self.cfg.goal
-        heads = [d for d in detections if d.prompt == head]
+        head = self._goal_head
+        heads = [d for d in detections if head is not None and d.prompt == head]
+        noun = head or self.state.goal_text
+        rivals = [d for d in detections if g.reject_competitors and _competes(d.prompt, noun)]
         kept = []
         for det in goal_dets:
-            match = max(heads, key=lambda h: _mask_iou(det.mask, h.mask), default=None)
-            if match is None or _mask_iou(det.mask, match.mask) < g.description_mask_iou:
-                reason = "head noun not detected"
-            elif det.score < g.description_score_ratio * match.score:
-                reason = "attributes do not fit"
-            else:
+            reference = det.score
+            reason = None
+            if head is not None:
+                match = _best_overlap(det, heads)
+                if match is None or _mask_iou(det.mask, match.mask) < g.description_mask_iou:
+                    reason = "head noun not detected"
+                elif det.score < g.description_score_ratio * match.score:
+                    reason = "attributes do not fit"
+                else:
+                    reference = match.score
+            if reason is None:
+                rival = max((r for r in rivals if _mask_iou(det.mask, r.mask) >= g.description_mask_iou),
+                            key=lambda r: r.score, default=None)
+                if rival is not None and rival.score * g.competitor_ratio > reference:
+                    reason = f"looks more like {rival.prompt}"
+            if reason is None:
                 kept.append(det)
-                continue
-            self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
+            else:
+                self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
         return kept
 
     def _detect(self, obs: AgentObservation) -> list[Detection]:
@@ -299,7 +312,7 @@ class NavigationAgent:
         prompts = [self.state.goal_text]
         if self._goal_head is not None:
             prompts.append(self._goal_head)
-        if self.memory is not None:
+        if self.memory is not None or self.cfg.goal.reject_competitors:
             prompts += [p for p in self.cfg.policy.landmark_vocabulary if p not in prompts]
         try:
             dets = self.detector.detect(obs.rgb, prompts, self.cfg.goal.detection_threshold, obs.ground_truth)
@@ -724,6 +737,27 @@ class Team:
         picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
         for agent, (frontier, utility) in zip(needing, picks, strict=True):
             agent.assign(frontier, utility)
+
+
+def _competes(prompt: str, noun: str) -> bool:
+    """Is ``prompt`` another object than ``noun`` -- not the same, a broader ("sink" for "bathroom sink") or a
+    narrower ("kitchen sink" for "sink") name of it?"""
+    a, b = set(prompt.lower().split()), set(noun.lower().split())
+    return not (a <= b or b <= a)
+
+
+def _best_overlap(det: Detection, others: list[Detection]) -> Detection | None:
+    return max(others, key=lambda o: (_mask_iou(det.mask, o.mask), o.score), default=None)
+
+
+def _best_label_per_mask(detections: list[Detection], iou: float) -> list[Detection]:
+    """One detection per object: where masks of several prompts overlap, the best-scoring prompt names it."""
+    order = sorted(detections, key=lambda d: -d.score)
+    kept: list[Detection] = []
+    for det in order:
+        if all(_mask_iou(det.mask, k.mask) < iou for k in kept):
+            kept.append(det)
+    return kept
 
 
 def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
