@@ -245,3 +245,28 @@ def test_a_goal_detection_that_another_landmark_explains_better_is_dropped():
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
     assert agent.projector.confirmed is not None
+
+
+def test_every_subtask_starts_with_a_look_around_that_a_sighting_cuts_short():
+    cfg = small_cfg()
+    world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])  # the goal is in the other room: nothing to see
+    agent = NavigationAgent(cfg, 0, detector=GoalBoxDetector(len(world_boxes())))
+    agent.detector.ids = world.observe(0)[1]
+    agent.start_subtask("refrigerator")
+    actions = []
+    for _ in range(cfg.policy.start_scan_turns + 1):
+        obs, agent.detector.ids = world.observe(0)
+        agent.perceive(obs)
+        actions.append(agent.act())
+        world.step(0, actions[-1])
+    assert actions[:-1] == [Action.TURN_LEFT] * cfg.policy.start_scan_turns
+    assert actions[-1] != Action.TURN_LEFT or agent.state.why != "looking around before moving"
+    # facing the goal from the start: two detections confirm it and the approach begins mid-scan
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
+    agent = NavigationAgent(cfg, 0, detector=GoalBoxDetector(len(world_boxes())))
+    agent.start_subtask("refrigerator")
+    for _ in range(3):
+        obs, agent.detector.ids = world.observe(0)
+        agent.perceive(obs)
+        agent.act()
+    assert agent.projector.confirmed is not None and agent.state.why != "looking around before moving"

@@ -133,6 +133,9 @@ class PolicyConfig(_Section):
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped
     give_up_no_frontier_steps: int = 24  # no frontier and no goal for this long: STOP
+    # turn on the spot at the start of every subtask (12 x 30 deg = a full turn): a target in view of where
+    # the team stands is found before anyone moves, and turning costs steps, not path length (SPL)
+    start_scan_turns: int = Field(12, ge=0)
     step_budget: int = 500
 
 

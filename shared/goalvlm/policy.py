@@ -149,6 +149,8 @@ class NavigationAgent:
         self._no_frontier_steps = 0
         self._memory_goal: MemoryEntry | None = None
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
+        self._scan_left = 0  # turns left of the look-around at the start of the subtask
+        self._head_missing = False  # this frame saw the description but not its head noun
         self._memory_look_steps = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
@@ -193,6 +195,7 @@ class NavigationAgent:
         self._memory_look_steps = 0
         self._blacklist = []
         self._second_pass = False
+        self._scan_left = self.cfg.policy.start_scan_turns
         # a new target is looked for up close again (what was seen from afar may hold it)
         self.close_seen[:] = False
         self._approach_best = math.inf
@@ -230,7 +233,12 @@ class NavigationAgent:
             if goal_obs is None or not goal_obs.accepted:
                 reason = "empty" if goal_obs is None else goal_obs.rejected_reason
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        confirmed = self.projector.observe(best.score if best is not None else 0.0, goal_obs)
+        if best is None and self._head_missing:
+            # the description was seen but its head noun missed in this frame: neither a confirmation nor
+            # evidence against one, so the streak of consistent detections is kept
+            confirmed = self.projector.confirmed
+        else:
+            confirmed = self.projector.observe(best.score if best is not None else 0.0, goal_obs)
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
@@ -276,6 +284,7 @@ class NavigationAgent:
         """The goal detections of a description goal that name this very instance: its head noun is
         detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
         (size, distance) scales both scores alike, so their ratio measures how well the attributes fit."""
+        self._head_missing = False
         if not goal_dets:
             return goal_dets
         g = self.cfg.goal
@@ -303,6 +312,7 @@ class NavigationAgent:
             if reason is None:
                 kept.append(det)
             else:
+                self._head_missing |= reason == "head noun not detected"
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
         return kept
 
@@ -365,7 +375,7 @@ class NavigationAgent:
         return self._target
 
     def needs_frontier(self) -> bool:
-        if self.state.mode != Mode.EXPLORE or self._approach_target() is not None:
+        if self.state.mode != Mode.EXPLORE or self._approach_target() is not None or self._scan_left > 0:
             return False
         if self._target is None:
             return True
@@ -520,7 +530,13 @@ class NavigationAgent:
         self.controller.update(rc, self._pose[2])
         approach = self._approach_target()
         if approach is not None:
+            self._scan_left = 0
             action = self._approach(approach, obstacle, visited, rc)
+        elif self._scan_left > 0:
+            self._scan_left -= 1
+            self.state.mode = Mode.EXPLORE
+            self.state.why = "looking around before moving"
+            action = Action.TURN_LEFT
         else:
             action = self._explore(obstacle, visited, rc)
         self.state.last_action = action
