@@ -90,6 +90,13 @@ class GoalProjector:
         self._confirmed = None
         self._support_weight = 0.0
 
+    def adopt(self, goal: ConfirmedGoal) -> None:
+        """Take a goal a teammate confirmed as this projector's own. Its support is the teammate's, not
+        known here: the first own sighting of it re-anchors the goal, later ones refine it."""
+        self._streak = []
+        self._confirmed = goal
+        self._support_weight = 0.0
+
     # ------------------------------------------------------------------ projection
     def project(
         self,

@@ -744,7 +744,7 @@ class Team:
         best = max(confirmed, key=lambda g: g.score)
         for a in self.agents:
             if a.projector.confirmed is None:
-                a.projector._confirmed = best  # noqa: SLF001 -- the team shares one confirmed goal
+                a.projector.adopt(best)  # the team shares one confirmed goal
 
     def _allocate(self, needing: list[NavigationAgent]) -> None:
         proposals = [a.propose(self.fused) for a in needing]
