@@ -29,6 +29,7 @@ from goalvlm.messages import (
     MessageError,
     Observation,
     Setpoint,
+    SharedGoal,
     SimControl,
     SimGroundTruth,
     SimReport,
@@ -95,7 +96,9 @@ def _all_messages(rng: np.random.Generator) -> list[Message]:
         CommandResult(agent_id=0, seq=3, status="refused", reason="outside the fence", pose=(0.0, 0.0, 0.0)),
         MapUpdate.from_maps(2, 9, full, None, ["obstacle", "explored", "goal", "visited"], 0.05),
         FusedMap(version=3, resolution_m=0.05, channel_names=["a", "b", "c", "d"], channels=full, contributors=[0, 1],
-                 agent_poses={0: (0.0, 1.0, 0.0), 1: (2.0, 1.0, 3.0)}, contributor_seqs={0: 7, 1: 8}),
+                 agent_poses={0: (0.0, 1.0, 0.0), 1: (2.0, 1.0, 3.0)}, contributor_seqs={0: 7, 1: 8}, complete_seq=7,
+                 goals={1: SharedGoal(task="ep-0/1", centroid_world=(1.5, -0.5), cells=[(3, 4), (3, 5)], score=0.8,
+                                      n_detections=2)}),
         FrontierUtilities(agent_id=1, seq=8, pose=(0.0, 0.0, 0.0), frontiers=[
             FrontierUtility(frontier_id=0, waypoint=(10, 20), world_xy=(-1.0, 2.0), utility=0.7),
             FrontierUtility(frontier_id=1, waypoint=(30, 5), world_xy=(3.0, -2.5), utility=0.2)]),

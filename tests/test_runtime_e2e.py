@@ -39,6 +39,7 @@ RUN_ENV = {
     "GOALVLM_RUNTIME_MAX_SUBTASKS": "2",
     "GOALVLM_POLICY__STEP_BUDGET": str(BUDGET),
     "GOALVLM_POLICY__USE_MEMORY": "false",
+    "GOALVLM_POLICY__START_SCAN_TURNS": "0",  # 16 steps: explore (and allocate) from the first one
     "GOALVLM_RUNTIME_AGENT_WAIT_S": "60",
     "GOALVLM_DETECTOR__TIMEOUT_S": "20",
     "GOALVLM_REASONER__TIMEOUT_S": "20",
@@ -167,7 +168,7 @@ def test_two_agent_episode_completes_is_deterministic_and_drops_malformed_messag
             if attempt == 1:  # the mission has exited: it leaves its drop counters in the run folder
                 mission_drops = json.loads((run.out / "bus_drops.json").read_text())
                 assert mission_drops[key_sim_report(m)] == {"malformed": 2}
-            results.append((run.rows(), run.step_log()))
+            results.append((run.rows(), run.step_log(), [a["adopted_goals"] for a in agents]))
         finally:
             run.close()
         assert all(a["steps"] > 0 and a["fusion_timeouts"] == 0 for a in agents), agents
@@ -186,8 +187,8 @@ def test_two_agent_episode_completes_is_deterministic_and_drops_malformed_messag
             assert summary["metrics"]["subtasks"] == 2 and 0.0 <= summary["metrics"]["SR"] <= 1.0
             assert list((out / "trajectories").glob("*.png"))
             assert record["runtime"] == "distributed"
-    (rows_a, steps_a), (rows_b, steps_b) = results
-    assert rows_a == rows_b
+    (rows_a, steps_a, adopted_a), (rows_b, steps_b, adopted_b) = results
+    assert rows_a == rows_b and adopted_a == adopted_b
     assert [s["poses"] for s in steps_a] == [s["poses"] for s in steps_b]
 
 

@@ -8,14 +8,19 @@ import numpy as np
 from goalvlm.config import MappingConfig
 from goalvlm.frontiers import Frontier
 from goalvlm.geometry import MapFrame
-from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, MapUpdate
+from goalvlm.goal_projector import ConfirmedGoal
+from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, MapUpdate, SharedGoal
 from goalvlm.policy import Proposal
 from goalvlm.runtime.exchange import (
+    MAX_SHARED_GOAL_CELLS,
     apply_update,
     batch_held_frontiers,
+    confirmed_goal,
     map_update,
     match_assignment,
     proposal_from_message,
+    shared_goal,
+    team_goal,
     utilities_message,
 )
 
@@ -72,3 +77,50 @@ def test_an_assignment_maps_back_to_the_agents_own_frontier_or_to_none():
     near = match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=7, waypoint=(53, 54), utility=0.4))
     assert near is not None and near[0].frontier_id == 1 and near[0].waypoint == (53, 54) and near[1] == 0.4
     assert match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=3, waypoint=(200, 200))) is None
+
+
+def test_a_confirmed_goal_travels_the_bus_and_the_best_of_this_subtask_is_adopted():
+    frame = MapFrame.from_config(MappingConfig())
+    rows, cols = np.mgrid[100:150, 200:250]  # 2500 cells: subsampled to fit the message
+    goal = ConfirmedGoal(centroid_world=(1.0, 2.0), centroid_cell=(125, 225), cells=(rows.ravel(), cols.ravel()),
+                         score=0.8, n_detections=3)
+    shared = shared_goal("ep/2", goal)
+    assert shared is not None and len(shared.cells) <= MAX_SHARED_GOAL_CELLS and shared_goal("ep/2", None) is None
+    update = MapUpdate.model_validate(map_update(1, 4, np.zeros((3, 8, 8), np.float32), None, 0.05,
+                                                 goal=shared).model_dump())
+    back = confirmed_goal(update.goal, frame)
+    assert back.centroid_world == (1.0, 2.0) and back.n_detections == 3 and back.score == 0.8
+    assert set(zip(*back.cells, strict=True)) <= set(zip(rows.ravel(), cols.ravel(), strict=True))
+    weaker = shared.model_copy(update={"score": 0.5})
+    stale = shared.model_copy(update={"score": 0.99, "task": "ep/1"})  # the previous subtask's
+    assert team_goal({0: weaker, 2: shared, 3: stale}, "ep/2", exclude=1) is shared
+    assert team_goal({1: shared}, "ep/2", exclude=1) is None  # its own goal is not news to an agent
+
+
+def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_step():
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.messages import FusedMap, Task
+    from goalvlm.policy import NavigationAgent
+    from goalvlm.runtime.settings import RuntimeSettings
+
+    from services.agent.app import AgentService
+
+    cfg = GoalVLMConfig()
+    service = AgentService(cfg, RuntimeSettings(), node=None, agent_id=0)
+    service.policy = NavigationAgent(cfg, 0)
+    service.task = Task(episode_id="ep", index=2, num_subtasks=5, goal_text="sofa", kind="object", category="sofa")
+    goal = SharedGoal(task="ep/2", centroid_world=(1.0, 2.0), cells=[(250, 260)], score=0.7, n_detections=2)
+    channels = np.zeros((3, 4, 4), np.uint8)
+
+    def fused(complete_seq):
+        return FusedMap(version=1, resolution_m=0.05, channel_names=["obstacle", "explored", "visited"],
+                        channels=channels, contributors=[0, 1], contributor_seqs={0: 5, 1: 5},
+                        complete_seq=complete_seq, goals={1: goal})
+
+    service.fused = fused(None)  # agent 1's update of step 5 is in, but not every live agent's
+    service._adopt_team_goal(5, "ep/2")
+    assert service.policy.projector.confirmed is None
+    service.fused = fused(5)
+    service._adopt_team_goal(5, "ep/2")
+    assert service.policy.projector.confirmed.centroid_world == (1.0, 2.0)
+    assert service.stats["adopted_goals"] == 1

@@ -45,9 +45,12 @@ from goalvlm.geometry import MapFrame
 from goalvlm.messages import AgentState, Assignment, Command, Event, FusedMap, Observation, Task
 from goalvlm.policy import AgentObservation, NavigationAgent, Proposal, allocate_team
 from goalvlm.runtime.exchange import (
+    confirmed_goal,
     held_frontiers,
     map_update,
     match_assignment,
+    shared_goal,
+    team_goal,
     utilities_message,
     waypoint_cell,
 )
@@ -82,7 +85,7 @@ class AgentService:
         self.last_seq = 0
         self.degraded: set[str] = set()
         self.stats = {"steps": 0, "fusion_timeouts": 0, "broker_allocations": 0, "solo_allocations": 0,
-                      "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0,
+                      "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0, "adopted_goals": 0,
                       "degraded_steps": {}}  # component -> steps it was degraded (detector, reasoner)
         self.obs_box = None
 
@@ -185,6 +188,22 @@ class AgentService:
             return channels  # this step's fusion of every contributor, the own update included
         return np.maximum(own, channels)
 
+    def _task_key(self) -> str:
+        return "" if self.task is None else f"{self.task.episode_id}/{self.task.index}"
+
+    def _adopt_team_goal(self, seq: int, task: str) -> None:
+        """Take the best goal a teammate confirmed in this step when this agent has none (``Team``'s goal
+        sharing): only from this step's complete fusion, so every run of a seeded mission does the same."""
+        p = self.policy
+        with self.cond:
+            fused = self.fused if self._fused_of(seq) else None
+        if fused is None or p.projector.confirmed is not None:
+            return
+        goal = team_goal(fused.goals, task, exclude=self.agent_id)
+        if goal is not None:
+            p.projector.adopt(confirmed_goal(goal, self.frame))
+            self.stats["adopted_goals"] += 1
+
     def _fused_of(self, seq: int) -> bool:
         f = self.fused
         return (f is not None and f.complete_seq is not None and f.complete_seq >= seq
@@ -225,13 +244,16 @@ class AgentService:
         grid = p.map.grid
         with self.cond:
             full, self.resync = self.last_sent is None or self.resync, False
-        update = map_update(self.agent_id, seq, grid, None if full else self.last_sent, self.res, obs.pose)
+        task = self._task_key()
+        update = map_update(self.agent_id, seq, grid, None if full else self.last_sent, self.res, obs.pose,
+                            goal=shared_goal(task, p.projector.confirmed))
         self.last_sent = grid.copy()
         size = self.node.publish(key_map(self.node.mission, self.agent_id), update)
         self.stats["map_bytes"] += size
         self.stats["last_map_bytes"] = size
 
         view = self._fused_view(seq, grid)
+        self._adopt_team_goal(seq, task)
         need = p.needs_frontier()
         proposal = p.propose(view) if need else None
         with self.cond:

@@ -38,6 +38,7 @@ from goalvlm.messages import (
     FrontierUtilities,
     FusedMap,
     MapUpdate,
+    SharedGoal,
     Task,
 )
 from goalvlm.policy import allocate_team
@@ -68,6 +69,7 @@ class FusionBroker:
         self.cond = threading.Condition()
         self.maps: dict[int, np.ndarray] = {}
         self.seqs: dict[int, int] = {}
+        self.goals: dict[int, SharedGoal] = {}  # agent -> the goal its latest update says it has confirmed
         self.poses: dict[int, tuple[float, float, float]] = {}
         self.states: dict[int, AgentState] = {}
         self.retired: np.ndarray | None = None
@@ -108,6 +110,10 @@ class FusionBroker:
         with self.cond:
             apply_update(self.maps, msg)
             self.seqs[msg.agent_id] = msg.seq
+            if msg.goal is None:
+                self.goals.pop(msg.agent_id, None)
+            else:
+                self.goals[msg.agent_id] = msg.goal
             if msg.pose is not None:
                 self.poses[msg.agent_id] = msg.pose
             self.dirty = True
@@ -153,6 +159,7 @@ class FusionBroker:
             self.retired = grid.copy() if self.retired is None or self.retired.shape != grid.shape else (
                 np.maximum(self.retired, grid))
         self.seqs.pop(aid, None)
+        self.goals.pop(aid, None)
         self.poses.pop(aid, None)
         self.states.pop(aid, None)
         for batch in self.requests.values():
@@ -178,7 +185,8 @@ class FusionBroker:
         return FusedMap(version=self.version, resolution_m=self.res, channel_names=channel_names(fused.shape[0]),
                         channels=compact(fused), contributors=contributors,
                         agent_poses={a: self.poses[a] for a in contributors if a in self.poses},
-                        contributor_seqs=seqs, complete_seq=min(seqs.values()) if complete else None)
+                        contributor_seqs=seqs, complete_seq=min(seqs.values()) if complete else None,
+                        goals={a: self.goals[a] for a in contributors if a in self.goals})
 
     def snapshot(self) -> FusedMap | None:
         with self.cond:

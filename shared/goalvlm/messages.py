@@ -471,6 +471,17 @@ class CommandResult(Message):
     elapsed_s: float = Field(default=0.0, ge=0)
 
 
+class SharedGoal(_Part):
+    """A goal one agent confirmed, as the team shares it (agent -> fusion -> every agent): in lockstep each
+    agent adopts the best one of the step when it has none, as the in-process ``Team`` does."""
+
+    task: str  # "<episode_id>/<subtask index>": a goal belongs to one subtask
+    centroid_world: tuple[float, float]
+    cells: list[Cell] = Field(default_factory=list, max_length=1024)  # the object's map cells (subsampled)
+    score: float = Field(ge=0, le=1)
+    n_detections: int = Field(ge=1)
+
+
 class MapUpdate(Message):
     """The part of one agent's map that changed: a window of every channel (agent -> fusion).
 
@@ -479,6 +490,7 @@ class MapUpdate(Message):
     """
 
     KIND: ClassVar[str] = "map_update"
+    VERSION: ClassVar[int] = 2  # v2: goal
 
     agent_id: int = Field(ge=0)
     seq: int = Field(ge=0)
@@ -490,6 +502,7 @@ class MapUpdate(Message):
     channels: MapChannels
     full: bool = False
     pose: Pose2D | None = None
+    goal: SharedGoal | None = None  # the goal this agent has confirmed after this step's perception
 
     @model_validator(mode="after")
     def _window_fits(self) -> MapUpdate:
@@ -551,7 +564,7 @@ class FusedMap(Message):
     """The max-fused map of all agents (fusion -> agents; also served on a queryable)."""
 
     KIND: ClassVar[str] = "fused_map"
-    VERSION: ClassVar[int] = 3  # v2: contributor_seqs; v3: complete_seq
+    VERSION: ClassVar[int] = 4  # v2: contributor_seqs; v3: complete_seq; v4: goals
 
     version: int = Field(ge=0)  # grows by one per published fusion
     timestamp: float = Field(default_factory=time.time)
@@ -567,6 +580,7 @@ class FusedMap(Message):
     # seq or later (None: some live agent's map is missing). A map with only the agents heard so far is
     # not "this step's fusion" even when their seqs are current.
     complete_seq: int | None = Field(default=None, ge=0)
+    goals: dict[int, SharedGoal] = Field(default_factory=dict)  # contributor -> the goal it has confirmed
 
     @model_validator(mode="after")
     def _channels_named(self) -> FusedMap:

@@ -17,8 +17,17 @@ import numpy as np
 
 from goalvlm.frontiers import Frontier
 from goalvlm.geometry import MapFrame
+from goalvlm.goal_projector import ConfirmedGoal
 from goalvlm.mapping import NUM_BASE_CHANNELS
-from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, FrontierUtility, MapUpdate, Pose2D
+from goalvlm.messages import (
+    AgentState,
+    AssignedFrontier,
+    FrontierUtilities,
+    FrontierUtility,
+    MapUpdate,
+    Pose2D,
+    SharedGoal,
+)
 from goalvlm.policy import Proposal
 
 BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
@@ -30,15 +39,47 @@ def channel_names(num_channels: int) -> list[str]:
 
 
 def map_update(agent_id: int, seq: int, current: np.ndarray, previous: np.ndarray | None, resolution_m: float,
-               pose: Pose2D | None = None) -> MapUpdate:
+               pose: Pose2D | None = None, goal: SharedGoal | None = None) -> MapUpdate:
     """The update from ``previous`` to ``current`` (``None``: the whole map); an empty window when equal."""
     names = channel_names(current.shape[0])
     update = MapUpdate.from_maps(agent_id, seq, current, previous, names, resolution_m, pose=pose)
-    if update is not None:
-        return update
-    rows, cols = current.shape[1:]
-    return MapUpdate(agent_id=agent_id, seq=seq, map_shape=(rows, cols), resolution_m=resolution_m,
-                     channel_names=names, window=(0, 0, 0, 0), channels=current[:, :0, :0], pose=pose)
+    if update is None:
+        rows, cols = current.shape[1:]
+        update = MapUpdate(agent_id=agent_id, seq=seq, map_shape=(rows, cols), resolution_m=resolution_m,
+                           channel_names=names, window=(0, 0, 0, 0), channels=current[:, :0, :0], pose=pose)
+    if goal is not None:
+        update.goal = goal
+    return update
+
+
+MAX_SHARED_GOAL_CELLS = 1024
+
+
+def shared_goal(task: str, goal: ConfirmedGoal | None) -> SharedGoal | None:
+    """A confirmed goal for the bus (at most ``MAX_SHARED_GOAL_CELLS`` of its cells, evenly subsampled)."""
+    if goal is None:
+        return None
+    rows, cols = (np.asarray(v, dtype=np.int64) for v in goal.cells)
+    step = max(1, math.ceil(len(rows) / MAX_SHARED_GOAL_CELLS))
+    cells = [(int(r), int(c)) for r, c in zip(rows[::step], cols[::step], strict=True)]
+    return SharedGoal(task=task, centroid_world=(float(goal.centroid_world[0]), float(goal.centroid_world[1])),
+                      cells=cells, score=float(np.clip(goal.score, 0.0, 1.0)), n_detections=max(1, goal.n_detections))
+
+
+def confirmed_goal(goal: SharedGoal, frame: MapFrame) -> ConfirmedGoal:
+    cells = np.asarray(goal.cells, dtype=np.int64).reshape(-1, 2)
+    r, c = frame.world_to_cell(*goal.centroid_world)
+    return ConfirmedGoal(centroid_world=goal.centroid_world, centroid_cell=(int(r), int(c)),
+                         cells=(cells[:, 0], cells[:, 1]), score=goal.score, n_detections=goal.n_detections)
+
+
+def team_goal(goals: dict[int, SharedGoal], task: str, exclude: int) -> SharedGoal | None:
+    """The goal to adopt from a step's fused map: the best-scoring one of this subtask (lowest id on ties),
+    as ``Team`` picks it."""
+    mine = [(aid, g) for aid, g in sorted(goals.items()) if aid != exclude and g.task == task]
+    if not mine:
+        return None
+    return max(mine, key=lambda item: (item[1].score, -item[0]))[1]
 
 
 def apply_update(maps: dict[int, np.ndarray], update: MapUpdate) -> np.ndarray:
