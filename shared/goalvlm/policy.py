@@ -298,14 +298,14 @@ class NavigationAgent:
             reason = None
             if head is not None:
                 match = _best_overlap(det, heads)
-                if match is None or _mask_iou(det.mask, match.mask) < g.description_mask_iou:
+                if match is None or _iou(det, match) < g.description_mask_iou:
                     reason = "head noun not detected"
                 elif det.score < g.description_score_ratio * match.score:
                     reason = "attributes do not fit"
                 else:
                     reference = match.score
             if reason is None:
-                rival = max((r for r in rivals if _mask_iou(det.mask, r.mask) >= g.description_mask_iou),
+                rival = max((r for r in rivals if _iou(det, r) >= g.description_mask_iou),
                             key=lambda r: r.score, default=None)
                 if rival is not None and rival.score * g.competitor_ratio > reference:
                     reason = f"looks more like {rival.prompt}"
@@ -763,7 +763,7 @@ def _competes(prompt: str, noun: str) -> bool:
 
 
 def _best_overlap(det: Detection, others: list[Detection]) -> Detection | None:
-    return max(others, key=lambda o: (_mask_iou(det.mask, o.mask), o.score), default=None)
+    return max(others, key=lambda o: (_iou(det, o), o.score), default=None)
 
 
 def _best_label_per_mask(detections: list[Detection], iou: float) -> list[Detection]:
@@ -771,9 +771,18 @@ def _best_label_per_mask(detections: list[Detection], iou: float) -> list[Detect
     order = sorted(detections, key=lambda d: -d.score)
     kept: list[Detection] = []
     for det in order:
-        if all(_mask_iou(det.mask, k.mask) < iou for k in kept):
+        if all(_iou(det, k) < iou for k in kept):
             kept.append(det)
     return kept
+
+
+def _iou(a: Detection, b: Detection) -> float:
+    """Mask IoU of two detections; 0 at once when their boxes (the masks' bounds) do not meet -- most pairs
+    of a frame's detections, so a step with dozens of them stays cheap."""
+    (ax0, ay0, ax1, ay1), (bx0, by0, bx1, by1) = a.box, b.box
+    if ax1 <= bx0 or bx1 <= ax0 or ay1 <= by0 or by1 <= ay0:
+        return 0.0
+    return _mask_iou(a.mask, b.mask)
 
 
 def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -36,7 +36,7 @@ def bench_sim_detector() -> dict[str, float]:
     def run() -> None:
         detector.detect(None, prompts, 0.3, frames[next(counter) % len(frames)])
 
-    return prefixed("sim_detect_160x120_13prompts", time_ms(run, repeats=100, warmup=10))
+    return prefixed(f"sim_detect_160x120_{len(prompts)}prompts", time_ms(run, repeats=100, warmup=10))
 
 
 BENCHMARKS = {"sim_detector": bench_sim_detector}

@@ -196,18 +196,26 @@ class SimDetector:
             visible.append(_Visible(int(iid), info, int(n), median))
         return visible
 
-    def _text_similarity(self, prompt: str, visible: list[_Visible]) -> np.ndarray:
-        # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
-        # shape, which would make a prompt's scores depend on the other prompts of the request
-        prompt_emb = np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64)
+    def _instance_texts(self, visible: list[_Visible]) -> tuple[np.ndarray, list[int], np.ndarray | None]:
+        """The visible instances' category and description embeddings (float64), once per request."""
         categories = np.asarray(self.encoder.encode([v.info.category for v in visible]), dtype=np.float64)
-        sims = categories @ prompt_emb
+        described = []
         if self.params.use_description:
             described = [i for i, v in enumerate(visible) if v.info.description.strip()]
-            if described:
-                descriptions = np.asarray(
-                    self.encoder.encode([visible[i].info.description for i in described]), dtype=np.float64)
-                sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
+        descriptions = None
+        if described:
+            descriptions = np.asarray(
+                self.encoder.encode([visible[i].info.description for i in described]), dtype=np.float64)
+        return categories, described, descriptions
+
+    def _text_similarity(self, prompt: str, texts: tuple[np.ndarray, list[int], np.ndarray | None]) -> np.ndarray:
+        # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
+        # shape, which would make a prompt's scores depend on the other prompts of the request
+        categories, described, descriptions = texts
+        prompt_emb = np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64)
+        sims = categories @ prompt_emb
+        if descriptions is not None:
+            sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
         return sims
 
     def _bias(self, iid: int, category: str, prompt: str) -> float:
@@ -284,6 +292,7 @@ class SimDetector:
         miss_prob = np.array([min(1.0, p.miss_rate + p.hard_miss_gain * (1.0 - p.difficulty_of(v.info.category)))
                               for v in visible])
 
+        texts = self._instance_texts(visible)
         detections: list[Detection] = []
         for prompt in prompts:
             rng = np.random.default_rng([self.seed, 2, frame_key, _stable_hash(prompt)])
@@ -292,7 +301,7 @@ class SimDetector:
             missed = rng.random(len(visible)) < miss_prob
             spurious_draw, spurious_pick, spurious_score = rng.random(), rng.random(), rng.random()
             bias = np.array([self._bias(v.instance_id, v.info.category, prompt) for v in visible])
-            sims = self._text_similarity(prompt, visible)
+            sims = self._text_similarity(prompt, texts)
             confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
             scores = np.where(missed, 0.0, confidence * visibility)
             if spurious_draw < p.spurious_rate:
