@@ -249,3 +249,11 @@ def test_openapi_documents_the_image_encoding():
     image = schema["properties"]["image"]
     assert image["contentEncoding"] == "base64" and "PNG or JPEG" in image["description"]
     assert "column-major" in api.RLEMask.model_json_schema()["description"]
+
+
+def test_the_policys_default_prompts_fit_one_detect_request():
+    from goalvlm.api import MAX_PROMPTS
+    from goalvlm.config import PolicyConfig
+
+    # a description goal, its head noun and every landmark: what an agent sends each step
+    assert len(PolicyConfig().landmark_vocabulary) + 2 <= MAX_PROMPTS

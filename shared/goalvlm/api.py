@@ -29,7 +29,7 @@ from goalvlm import perception as P
 from goalvlm.codec import DecodeError, b64decode, b64decode_image, b64encode_image, rle_decode, rle_encode
 
 API_VERSION = "v1"
-MAX_PROMPTS = 64
+MAX_PROMPTS = 128  # the goal, its head noun and the default 64-entry landmark vocabulary fit with room
 MAX_FRONTIERS = 16  # schema bound; a server also enforces its configured K (frontiers.max_candidates)
 
 Text = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=300)]
