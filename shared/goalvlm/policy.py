@@ -297,8 +297,8 @@ class NavigationAgent:
             reference = det.score
             reason = None
             if head is not None:
-                match = _best_overlap(det, heads)
-                if match is None or _iou(det, match) < g.description_mask_iou:
+                match, overlap = _best_overlap(det, heads)
+                if match is None or overlap < g.description_mask_iou:
                     reason = "head noun not detected"
                 elif det.score < g.description_score_ratio * match.score:
                     reason = "attributes do not fit"
@@ -762,8 +762,13 @@ def _competes(prompt: str, noun: str) -> bool:
     return not (a <= b or b <= a)
 
 
-def _best_overlap(det: Detection, others: list[Detection]) -> Detection | None:
-    return max(others, key=lambda o: (_iou(det, o), o.score), default=None)
+def _best_overlap(det: Detection, others: list[Detection]) -> tuple[Detection | None, float]:
+    """The detection overlapping ``det`` most (the higher score on ties) and that IoU."""
+    scored = [(_iou(det, o), o.score, i) for i, o in enumerate(others)]
+    if not scored:
+        return None, 0.0
+    iou, _, i = max(scored, key=lambda t: (t[0], t[1], -t[2]))
+    return others[i], iou
 
 
 def _best_label_per_mask(detections: list[Detection], iou: float) -> list[Detection]:
