@@ -81,6 +81,9 @@ def _worker_init() -> None:
         torch.set_num_threads(1)
     except ImportError:
         pass
+    import cv2
+
+    cv2.setNumThreads(1)  # OpenCV's own pool would put 2 threads per worker on each core
 
 
 def _run_one(job: tuple[int, dict[str, Any], str, bool]) -> dict[str, Any]:

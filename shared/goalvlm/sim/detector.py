@@ -160,6 +160,9 @@ class SimDetector:
         self._encoder = encoder
         self.seed = int(seed)
         self._bias_cache: dict[tuple[int, str, str], float] = {}
+        # per prompt: its hash (seeds its noise streams) and its embedding in float64; pure functions of the
+        # prompt, kept because a policy asks for the same ~65 prompts every frame
+        self._prompt_cache: dict[str, tuple[int, np.ndarray]] = {}
 
     @property
     def encoder(self):
@@ -212,11 +215,20 @@ class SimDetector:
         # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
         # shape, which would make a prompt's scores depend on the other prompts of the request
         categories, described, descriptions = texts
-        prompt_emb = np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64)
+        prompt_emb = self._prompt(prompt)[1]
         sims = categories @ prompt_emb
         if descriptions is not None:
             sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
         return sims
+
+    def _prompt(self, prompt: str) -> tuple[int, np.ndarray]:
+        cached = self._prompt_cache.get(prompt)
+        if cached is None:
+            if len(self._prompt_cache) >= _BIAS_CACHE_MAX:
+                self._prompt_cache.clear()
+            cached = (_stable_hash(prompt), np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64))
+            self._prompt_cache[prompt] = cached
+        return cached
 
     def _bias(self, iid: int, category: str, prompt: str) -> float:
         key = (iid, category, prompt)
@@ -295,7 +307,8 @@ class SimDetector:
         texts = self._instance_texts(visible)
         detections: list[Detection] = []
         for prompt in prompts:
-            rng = np.random.default_rng([self.seed, 2, frame_key, _stable_hash(prompt)])
+            prompt_hash = self._prompt(prompt)[0]
+            rng = np.random.default_rng([self.seed, 2, frame_key, prompt_hash])
             # draw every stream in full so each instance's outcome does not depend on the others'
             noise = rng.normal(0.0, p.frame_noise_std, size=len(visible))
             missed = rng.random(len(visible)) < miss_prob
@@ -310,7 +323,9 @@ class SimDetector:
                 if candidates.size:
                     j = candidates[int(spurious_pick * candidates.size)]
                     scores[j] = p.spurious_score_low + spurious_score * (p.spurious_score_high - p.spurious_score_low)
-            mask_rng = np.random.default_rng([self.seed, 3, frame_key, _stable_hash(prompt)])
+            if not np.any((scores >= threshold) & (scores > 0.0)):
+                continue  # most prompts fit nothing in view: skip seeding their mask stream
+            mask_rng = np.random.default_rng([self.seed, 3, frame_key, prompt_hash])
             for j in np.argsort(-scores, kind="stable"):
                 score = float(scores[j])
                 if score < threshold or score <= 0.0:
