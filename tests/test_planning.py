@@ -308,7 +308,7 @@ def test_bearing_rule_converges_without_oscillation():
             b = ctrl.bearing((50.5, 50.5), th, target)
             action = ctrl._choose((50.5, 50.5), th, target, at_goal=False)
             if action == Action.FORWARD:
-                assert abs(b) <= math.radians(5.0) + 1e-9
+                assert abs(b) <= math.radians(CFG.planning.forward_tolerance_deg) + 1e-9
                 break
             signs.append(action.turn_sign())
             deg = CFG.planning.turn_deg if action in (Action.TURN_LEFT, Action.TURN_RIGHT) else 10.0

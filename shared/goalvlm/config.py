@@ -53,6 +53,10 @@ class GoalConfig(_Section):
     depth_percentile_low: float = 10.0  # inlier band of depths inside a mask
     depth_percentile_high: float = 60.0
     depth_inlier_margin_m: float = 0.30
+    # the mask is eroded by this many pixels before projection (boundary pixels belong to the neighbours);
+    # masks whose core would keep fewer than max(min pixels, a quarter of the mask) are projected whole
+    mask_erode_px: int = Field(2, ge=0)
+    mask_core_min_pixels: int = Field(12, ge=1)
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
     floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
@@ -90,6 +94,9 @@ class PlanningConfig(_Section):
     forward_step_m: float = 0.25
     turn_deg: float = 30.0
     small_turn_deg: float = 10.0
+    # walk on while the short-term goal is within this bearing (the plan is redone every step, so the error
+    # does not add up); a tight band spends most of the step budget on 10-degree turns
+    forward_tolerance_deg: float = Field(15.0, ge=0.0)
     short_term_goal_cells: int = 25  # clip, 1.25 m
     stop_radius_m: float = 0.7  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
     stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push

@@ -125,6 +125,7 @@ class GoalProjector:
         n_mask = int(mask.sum())
         if n_mask == 0:
             return None
+        mask = self._core(mask, n_mask)
         vs, us = np.nonzero(mask & valid_depth_mask(depth, cam.min_depth_m, cam.max_depth_m))
         if vs.size == 0:
             return GoalObservation(rejected_reason=REJECT_NO_DEPTH, n_mask_pixels=n_mask)
@@ -170,6 +171,18 @@ class GoalProjector:
             n_blocked=n_blocked,
             depth_m=float(np.median(z)),
         )
+
+    def _core(self, mask: np.ndarray, n_mask: int) -> np.ndarray:
+        """The mask without its boundary band. Masks bleed a pixel or two onto what touches the object in
+        the image, and those pixels land on the neighbour's surface (a dishwasher beside the trash can, the
+        coffee table in front of the sofa) at much the same depth, so the depth band keeps them; they pull
+        the goal's nearest cell up to half a metre towards the agent, which then stops outside success range.
+        A mask too small to survive the erosion is used whole."""
+        k = self.cfg.goal.mask_erode_px
+        if k <= 0:
+            return mask
+        core = cv2.erode(mask.view(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).view(bool)
+        return core if int(core.sum()) >= max(self.cfg.goal.mask_core_min_pixels, n_mask // 4) else mask
 
     def _blocked_by_wall(
         self, obstacle: np.ndarray, x: float, y: float, points: np.ndarray, rows: np.ndarray, cols: np.ndarray

@@ -453,11 +453,12 @@ class Controller:
         self.planning = cfg.planning.model_copy()
         self.small_turn = math.radians(self.planning.small_turn_deg)
         self.turn = math.radians(self.planning.turn_deg)
-        # Thresholds that never flip the turn direction: FORWARD within small_turn / 2; a big turn only when
-        # |bearing| > turn - small_turn / 2, so it lands inside the FORWARD band or on the same side; a small
-        # turn otherwise, which likewise never crosses past -small_turn / 2.
-        self.forward_tolerance = self.small_turn / 2.0
+        # Thresholds that never flip the turn direction: FORWARD within forward_tolerance (at least
+        # small_turn / 2); a big turn only when |bearing| > turn - small_turn / 2, so it lands inside the
+        # FORWARD band or on the same side; a small turn otherwise, which likewise never crosses past it.
         self.big_turn_above = self.turn - self.small_turn / 2.0
+        self.forward_tolerance = min(max(math.radians(self.planning.forward_tolerance_deg), self.small_turn / 2.0),
+                                     self.big_turn_above)
         self.collision = np.zeros(self.shape, bool)
         self.status = ControllerStatus()
         self.cycle_window = cycle_window

@@ -529,7 +529,9 @@ class NavigationAgent:
         rc = self._agent_rc()
         self.controller.update(rc, self._pose[2])
         approach = self._approach_target()
-        if approach is not None:
+        if approach is not None and (approach[0] == "detector" or self._scan_left == 0):
+            # a remembered instance waits for the look-around: turning is free in path length and often
+            # confirms a nearer instance of the goal (the memory may hold a farther one, or a wrong one)
             self._scan_left = 0
             action = self._approach(approach, obstacle, visited, rc)
         elif self._scan_left > 0:
@@ -592,8 +594,16 @@ class NavigationAgent:
             self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         # plan to free cells within the stop radius of the goal; cells of the object itself are obstacles
+        goal_radius = int(self.cfg.planning.stop_radius_m / self.res)
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0, collision=self.controller.collision,
-                                 goal_radius_cells=int(self.cfg.planning.stop_radius_m / self.res))
+                                 goal_radius_cells=goal_radius)
+        if not plan.reachable and self.controller.collision.any():
+            # the way may be shut only by bump marks (often a teammate that stood in a doorway and has moved
+            # on): forget them before giving the goal up, as propose() does for frontiers
+            self.controller.collision[:] = False
+            self.state.collision_resets += 1
+            plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0,
+                                     collision=self.controller.collision, goal_radius_cells=goal_radius)
         self.state.why = f"approach {source} goal, {near:.2f} m (path {plan.distance_m:.2f} m)"
         if plan.distance_m < self._approach_best - 0.1:
             self._approach_best = plan.distance_m
@@ -611,7 +621,7 @@ class NavigationAgent:
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
         if not plan.reachable and source == "memory":
-            self.memory.mark_rejected(self._memory_goal)
+            # not reachable from here is no evidence against the entry: drop it for this agent only
             self._memory_goal = None
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
