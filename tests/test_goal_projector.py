@@ -196,3 +196,37 @@ def test_project_then_observe_end_to_end(cfg, intr):
         depth, ids = render_depth(intr, pose, cfg.camera.height_m, [panel])
         goal = projector.observe(0.7, projector.project(ids == 1, depth, pose, intr))
     assert goal is not None and math.dist(goal.centroid_world, target) < 0.10
+
+
+def test_the_mask_boundary_band_on_a_nearer_neighbour_does_not_pull_the_goal_closer(cfg, intr):
+    """A mask that spills one pixel onto the object standing in front (a coffee table before the sofa, at
+    much the same depth, so the depth band keeps it) must not put goal cells on that neighbour."""
+    pose = (0.0, 0.0, 0.0)
+    target = Box(2.3, -0.4, 2.6, 0.4, 0.0, 0.9)
+    neighbour = Box(2.03, -0.2, 2.05, 0.2, 0.0, 0.5)  # a board 0.25 m in front, hiding the target's foot
+    depth, ids = render_depth(intr, pose, cfg.camera.height_m, [target, neighbour])
+    mask = ids == 1
+    spill = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert (spill & (ids == 2)).sum() > 5
+
+    def nearest_x(c):
+        projector = GoalProjector(c, SemanticMap(c).frame)
+        obs = projector.project(spill, depth, pose, intr)
+        assert obs is not None and obs.accepted
+        x, _ = projector.frame.cell_to_world(*obs.cells)
+        return float(x.min())
+
+    res = cfg.mapping.resolution_m
+    assert nearest_x(cfg) >= target.lo[0] - 1.5 * res
+    whole = cfg.model_copy(deep=True)
+    whole.goal.mask_erode_px = 0
+    assert nearest_x(whole) < target.lo[0] - 0.2  # what the erosion prevents: cells on the board
+
+
+def test_a_mask_too_small_to_erode_is_projected_whole(cfg, intr):
+    pose = (0.0, 0.0, 0.0)
+    depth, ids = render_depth(intr, pose, cfg.camera.height_m, [Box(4.0, -0.03, 4.05, 0.03, 1.0, 1.06)])
+    mask = ids == 1
+    assert 0 < mask.sum() < 30
+    obs = GoalProjector(cfg, SemanticMap(cfg).frame).project(mask, depth, pose, intr)
+    assert obs is not None and obs.accepted and obs.n_inliers > 0

@@ -270,3 +270,35 @@ def test_every_subtask_starts_with_a_look_around_that_a_sighting_cuts_short():
         agent.perceive(obs)
         agent.act()
     assert agent.projector.confirmed is not None and agent.state.why != "looking around before moving"
+
+
+def test_a_description_seen_without_its_head_noun_is_walked_up_to_once_then_left():
+    """"the ... refrigerator next to the window": the detector answers the description on a mask but never
+    "refrigerator" -- the agent walks up to that place, looks around, and does not come back to it."""
+    cfg = small_cfg("goalvlm")
+    cfg.policy.start_scan_turns = 0
+    world = BoxWorld(cfg, [(2.2, -1.2, math.pi / 2)])  # right room, the goal box ~2.8 m ahead-left
+    class DescriptionOnly(DescribedGoalDetector):
+        def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+            if (self.ids == self.goal_id).sum() < 15:
+                return []
+            return [d for d in super().detect(rgb, prompts, threshold, ground_truth) if d.score >= threshold]
+
+    det = DescriptionOnly(len(world_boxes()), description_score=0.8, head_score=0.0)
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask(DESCRIPTION)
+    sources, closest = [], math.inf
+    for _ in range(120):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+        action = agent.act()
+        sources.append(agent.state.goal_source)
+        if agent.state.goal_source == "inspect":
+            closest = min(closest, dist_to_goal(*world.poses[0][:2]))
+        world.step(0, action)
+    assert agent.projector.confirmed is None  # never the goal itself: its head noun was never detected
+    assert "inspect" in sources
+    assert closest <= cfg.policy.inspect_radius_m + 0.3
+    assert agent.state.inspections == 1  # looked at once, then left for good
+    assert agent._inspect is None and len(agent._inspected) == 1
+    assert agent.state.goal_rejections["head noun not detected"] > 0

@@ -129,6 +129,11 @@ class PolicyConfig(_Section):
     memory_match_threshold: float = 0.80
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
+    # a description goal detected without its head noun points at what the object is on or next to: walk up
+    # to within inspect_radius_m of it and look around (memory_look_steps); places within inspect_skip_radius_m
+    # of one already inspected are not inspected again; 0 turns it off
+    inspect_radius_m: float = Field(1.0, ge=0.0)
+    inspect_skip_radius_m: float = Field(1.5, gt=0.0)
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
     distance_weight: float = 0.6  # train-8: 0.3 -> SR 0.689 / SPL 0.240, 0.6 -> 0.756 / 0.320, 0.8 -> 0.778 / 0.236
@@ -149,6 +154,9 @@ class PolicyConfig(_Section):
 class CoordinationConfig(_Section):
     allocation: str = "greedy"  # greedy | optimal | none
     neighbour_radius_m: float = 1.5  # frontiers this close to a taken one are removed too
+    # once the goal is confirmed only the agent nearest to it walks there (the team's path length counts
+    # each step some agent moves); the others turn on the spot, which keeps them looking
+    single_approacher: bool = False
 
 
 class DetectorConfig(_Section):

@@ -79,7 +79,7 @@ class AgentState:
     mode: Mode = Mode.EXPLORE
     goal_text: str = ""
     goal_world: tuple[float, float] | None = None
-    goal_source: str | None = None  # "detector" | "memory"
+    goal_source: str | None = None  # "detector" | "memory" | "inspect"
     frontier_id: int | None = None
     frontier_world: tuple[float, float] | None = None
     why: str = "no task"
@@ -93,6 +93,7 @@ class AgentState:
     collision_resets: int = 0  # times the agent forgot its bump marks because no frontier was reachable
     goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
+    inspections: int = 0  # places a description pointed at that the agent walked up to for a closer look
 
 
 @dataclass
@@ -150,7 +151,13 @@ class NavigationAgent:
         self._memory_goal: MemoryEntry | None = None
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
-        self._head_missing = False  # this frame saw the description but not its head noun
+        # where a description goal was detected without its head noun: usually the thing it is "on" or "next
+        # to" (the coffee table of "the pink mug on the coffee table"); the agent walks up to look closely
+        self._inspect: tuple[float, float] | None = None
+        self._inspected: list[tuple[float, float]] = []
+        # set by the team: a teammate is nearer the shared confirmed goal, so this agent looks around instead
+        # of walking (the team's path length counts every step any agent moves)
+        self.hold_approach = False
         self._memory_look_steps = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
@@ -193,6 +200,8 @@ class NavigationAgent:
         self._no_frontier_steps = 0
         self._memory_goal = None
         self._memory_look_steps = 0
+        self._inspect = None
+        self._inspected = []
         self._blacklist = []
         self._second_pass = False
         self._scan_left = self.cfg.policy.start_scan_turns
@@ -221,7 +230,8 @@ class NavigationAgent:
         self.trail[r, c] = True
         self._mark_seen_free_space(obs)
         detections = self._detect(obs)
-        goal_dets = self._verified([d for d in detections if d.prompt == self.state.goal_text], detections)
+        goal_dets, head_missed = self._verified([d for d in detections if d.prompt == self.state.goal_text],
+                                                detections)
         best = max(goal_dets, key=lambda d: d.score, default=None)
         obstacle = self.map.grid[TALL] > 0.5
         goal_obs = None
@@ -233,7 +243,7 @@ class NavigationAgent:
             if goal_obs is None or not goal_obs.accepted:
                 reason = "empty" if goal_obs is None else goal_obs.rejected_reason
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        if best is None and self._head_missing:
+        if best is None and head_missed:
             # the description was seen but its head noun missed in this frame: neither a confirmation nor
             # evidence against one, so the streak of consistent detections is kept
             confirmed = self.projector.confirmed
@@ -242,6 +252,8 @@ class NavigationAgent:
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
+        elif head_missed and self._memory_goal is None and self._inspect is None:
+            self._choose_inspection(head_missed, obs, obstacle)
         unverified = {id(d) for d in detections if d.prompt == self.state.goal_text} - {id(d) for d in goal_dets}
         named = _best_label_per_mask([d for d in detections if id(d) not in unverified],
                                      self.cfg.goal.description_mask_iou)
@@ -280,19 +292,20 @@ class NavigationAgent:
         near = np.hypot(cx - x, cy - y) <= self.cfg.policy.close_range_m
         self.close_seen[rows[near] + r0, cols[near] + c0] = True
 
-    def _verified(self, goal_dets: list[Detection], detections: list[Detection]) -> list[Detection]:
+    def _verified(self, goal_dets: list[Detection],
+                  detections: list[Detection]) -> tuple[list[Detection], list[Detection]]:
         """The goal detections of a description goal that name this very instance: its head noun is
         detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
-        (size, distance) scales both scores alike, so their ratio measures how well the attributes fit."""
-        self._head_missing = False
+        (size, distance) scales both scores alike, so their ratio measures how well the attributes fit.
+        Also returns the goal detections refused only because the head noun was not detected on them."""
         if not goal_dets:
-            return goal_dets
+            return goal_dets, []
         g = self.cfg.goal
         head = self._goal_head
         heads = [d for d in detections if head is not None and d.prompt == head]
         noun = head or self.state.goal_text
         rivals = [d for d in detections if g.reject_competitors and _competes(d.prompt, noun)]
-        kept = []
+        kept, head_missed = [], []
         for det in goal_dets:
             reference = det.score
             reason = None
@@ -312,9 +325,31 @@ class NavigationAgent:
             if reason is None:
                 kept.append(det)
             else:
-                self._head_missing |= reason == "head noun not detected"
+                if reason == "head noun not detected":
+                    head_missed.append(det)
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        return kept
+        return kept, head_missed
+
+    def _choose_inspection(self, hints: list[Detection], obs: AgentObservation, obstacle: np.ndarray) -> None:
+        """Walk up to the best description hint not looked at closely yet (``PolicyConfig.inspect_*``)."""
+        p = self.cfg.policy
+        if p.inspect_radius_m <= 0:
+            return
+        best = max(hints, key=lambda d: d.score)
+        seen = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
+                                      camera_height_m=obs.camera_height_m)
+        if seen is None or not seen.accepted:
+            return
+        cx, cy = seen.centroid_world
+        if any(math.hypot(cx - ix, cy - iy) <= p.inspect_skip_radius_m for ix, iy in self._inspected):
+            return
+        self._inspected.append((cx, cy))
+        x, y, _ = obs.pose
+        if math.hypot(cx - x, cy - y) > p.inspect_radius_m:
+            self._inspect = (cx, cy)
+            self._memory_look_steps = 0
+            self._approach_best, self._approach_stall = math.inf, 0
+            self.state.inspections += 1
 
     def _detect(self, obs: AgentObservation) -> list[Detection]:
         if self.detector is None or obs.rgb is None:
@@ -555,6 +590,9 @@ class NavigationAgent:
         if self._memory_goal is not None:
             r, c = self.frame.world_to_cell(self._memory_goal.x, self._memory_goal.y)
             return "memory", np.array([[int(r), int(c)]])
+        if self._inspect is not None:
+            r, c = self.frame.world_to_cell(*self._inspect)
+            return "inspect", np.array([[int(r), int(c)]])
         return None
 
     def _approach(self, target: tuple[str, np.ndarray], obstacle: np.ndarray, visited: np.ndarray,
@@ -573,19 +611,20 @@ class NavigationAgent:
                 self.state.why = f"confirmed goal {near:.2f} m away: STOP"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         else:
-            self.state.goal_source = "memory"
-            self.state.goal_world = self._memory_goal.xy
-            if near <= self.cfg.policy.memory_arrival_radius_m:
-                # remembered instance should be in view now: look around until the detector confirms it
+            memory = source == "memory"
+            self.state.goal_source = source
+            self.state.goal_world = self._memory_goal.xy if memory else self._inspect
+            arrival = self.cfg.policy.memory_arrival_radius_m if memory else self.cfg.policy.inspect_radius_m
+            if near <= arrival:
+                # the remembered instance (or what the description pointed at) should be in view now: look
+                # around until the detector confirms the goal
                 self._memory_look_steps += 1
                 if self._memory_look_steps > self.cfg.policy.memory_look_steps:
-                    self.memory.mark_rejected(self._memory_goal)
-                    self.state.memory_rejections += 1
-                    self._memory_goal = None
-                    self.state.why = "remembered instance not confirmed on approach: explore"
+                    self._drop_lead(source, rejected=True)
+                    self.state.why = f"{source} lead not confirmed up close: explore"
                     self.state.mode = Mode.EXPLORE
                     return self._explore(obstacle, visited, rc)
-                self.state.why = "at remembered instance: looking for confirmation"
+                self.state.why = f"at {source} lead: looking for confirmation"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         status = self.controller.status
         blocked = status.collided or status.gave_up
@@ -593,6 +632,9 @@ class NavigationAgent:
             # blocked right next to the goal: closer is not possible from here, and this is inside success range
             self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
+        if source == "detector" and self.hold_approach:
+            self.state.why = f"a teammate is nearer the confirmed goal ({near:.2f} m from here): looking around"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         # plan to free cells within the stop radius of the goal; cells of the object itself are obstacles
         goal_radius = int(self.cfg.planning.stop_radius_m / self.res)
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0, collision=self.controller.collision,
@@ -615,17 +657,27 @@ class NavigationAgent:
             self.state.why = "goal approach stalled: dropped, exploring"
             self.projector.reset()
             self._approach_best, self._approach_stall = math.inf, 0
-            if source == "memory":
-                self.memory.mark_rejected(self._memory_goal)
-                self._memory_goal = None
+            if source != "detector":
+                self._drop_lead(source, rejected=True)
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
-        if not plan.reachable and source == "memory":
-            # not reachable from here is no evidence against the entry: drop it for this agent only
-            self._memory_goal = None
+        if not plan.reachable and source != "detector":
+            # not reachable from here is no evidence against a remembered entry: drop it for this agent only
+            self._drop_lead(source, rejected=False)
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    def _drop_lead(self, source: str, rejected: bool) -> None:
+        """Give up the remembered instance or the description's pointer being approached."""
+        if source == "memory":
+            if rejected:
+                self.memory.mark_rejected(self._memory_goal)
+                self.state.memory_rejections += 1
+            self._memory_goal = None
+        else:
+            self._inspect = None
+        self._memory_look_steps = 0
 
     def _explore(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
         self.state.mode = Mode.EXPLORE
@@ -745,7 +797,21 @@ class Team:
         needing = [a for a in self.agents if a.needs_frontier()]
         if needing:
             self._allocate(needing)
+        self._choose_approacher()
         return [a.act(self.fused) for a in self.agents]
+
+    def _choose_approacher(self) -> None:
+        """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around."""
+        near = []
+        for a in self.agents:
+            a.hold_approach = False
+            goal = a.projector.confirmed
+            if goal is not None and a._pose is not None and len(goal.cells[0]):
+                r, c = a._agent_rc()
+                near.append((float(np.min(np.hypot(goal.cells[0] + 0.5 - r, goal.cells[1] + 0.5 - c))), a.agent_id, a))
+        if len(near) > 1 and self.agents[0].cfg.coordination.single_approacher:
+            for _, _, a in sorted(near, key=lambda t: (t[0], t[1]))[1:]:
+                a.hold_approach = True
 
     def _share_goal(self) -> None:
         confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
