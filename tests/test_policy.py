@@ -302,3 +302,40 @@ def test_a_description_seen_without_its_head_noun_is_walked_up_to_once_then_left
     assert agent.state.inspections == 1  # looked at once, then left for good
     assert agent._inspect is None and len(agent._inspected) == 1
     assert agent.state.goal_rejections["head noun not detected"] > 0
+
+
+def test_once_the_goal_is_confirmed_only_the_nearest_agent_walks_to_it():
+    from goalvlm.policy import approacher, goal_distance_cells
+
+    assert approacher({0: 5.0, 1: 3.0, 2: 3.0}) == 1  # nearest, lowest id on ties
+    assert approacher({0: math.inf}) is None and approacher({}) is None
+    assert goal_distance_cells((0.5, 0.5), (np.array([0, 3]), np.array([4, 0]))) == pytest.approx(3.0)
+
+    def walk(single: bool):
+        cfg = small_cfg()
+        cfg.coordination.single_approacher = single
+        goal_id = len(world_boxes())
+        world = BoxWorld(cfg, [(2.2, -1.4, math.pi / 2), (-2.0, -1.0, 0.0)])  # agent 0 near the goal
+        detectors = [GoalBoxDetector(goal_id) for _ in range(2)]
+        team = Team([NavigationAgent(cfg, i, detector=detectors[i]) for i in range(2)])
+        team.start_subtask("refrigerator")
+        moved_while_held = 0
+        for _ in range(300):
+            observations = []
+            for i, det in enumerate(detectors):
+                obs, det.ids = world.observe(i)
+                observations.append(obs)
+            actions = team.step(observations)
+            if Action.STOP in actions:
+                break
+            both = all(a.projector.confirmed is not None for a in team.agents)
+            moved_while_held += both and actions[1] == Action.FORWARD
+            for i, a in enumerate(actions):
+                world.step(i, a)
+        return actions.index(Action.STOP) if Action.STOP in actions else None, moved_while_held, team
+
+    stopper, far_moves, team = walk(True)
+    assert stopper == 0 and far_moves == 0  # the far agent held the shared goal but stayed put
+    assert "teammate is nearer" in team.agents[1].state.why
+    _, far_moves_without, _ = walk(False)
+    assert far_moves_without > 0  # without the rule both walk to it

@@ -43,7 +43,7 @@ from goalvlm.bus import (
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
 from goalvlm.messages import AgentState, Assignment, Command, Event, FusedMap, Observation, Task
-from goalvlm.policy import AgentObservation, NavigationAgent, Proposal, allocate_team
+from goalvlm.policy import AgentObservation, NavigationAgent, Proposal, allocate_team, approacher, goal_distance_cells
 from goalvlm.runtime.exchange import (
     confirmed_goal,
     held_frontiers,
@@ -204,6 +204,27 @@ class AgentService:
             p.projector.adopt(confirmed_goal(goal, self.frame))
             self.stats["adopted_goals"] += 1
 
+    def _choose_approacher(self, seq: int, task: str) -> None:
+        """``Team``'s rule: of the agents with a confirmed goal, only the nearest walks to it. Teammates'
+        goals and poses come from this step's complete fusion (a goal a teammate adopts in this step shows
+        there one step later)."""
+        p = self.policy
+        p.hold_approach = False
+        if not self.cfg.coordination.single_approacher or p.projector.confirmed is None:
+            return
+        with self.cond:
+            fused = self.fused if self._fused_of(seq) else None
+        claims = {self.agent_id: goal_distance_cells(p._agent_rc(), p.projector.confirmed.cells)}
+        if fused is not None:
+            for aid, goal in fused.goals.items():
+                pose = fused.agent_poses.get(aid)
+                if aid == self.agent_id or goal.task != task or pose is None or not goal.cells:
+                    continue
+                rc = ((pose[1] - self.frame.oy) / self.res, (pose[0] - self.frame.ox) / self.res)  # as _agent_rc
+                cells = np.asarray(goal.cells, dtype=np.int64).reshape(-1, 2)
+                claims[aid] = goal_distance_cells(rc, (cells[:, 0], cells[:, 1]))
+        p.hold_approach = approacher(claims) != self.agent_id
+
     def _fused_of(self, seq: int) -> bool:
         f = self.fused
         return (f is not None and f.complete_seq is not None and f.complete_seq >= seq
@@ -254,6 +275,7 @@ class AgentService:
 
         view = self._fused_view(seq, grid)
         self._adopt_team_goal(seq, task)
+        self._choose_approacher(seq, task)
         need = p.needs_frontier()
         proposal = p.propose(view) if need else None
         with self.cond:

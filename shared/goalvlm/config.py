@@ -131,8 +131,9 @@ class PolicyConfig(_Section):
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up
     # to within inspect_radius_m of it and look around (memory_look_steps); places within inspect_skip_radius_m
-    # of one already inspected are not inspected again; 0 turns it off
-    inspect_radius_m: float = Field(1.0, ge=0.0)
+    # of one already inspected are not inspected again; 0 turns it off. Not closer: with a 68 deg vertical
+    # field of view a 1.31 m camera sees a 0.45 m high seat or table top only from 1.3 m away
+    inspect_radius_m: float = Field(1.5, ge=0.0)
     inspect_skip_radius_m: float = Field(1.5, gt=0.0)
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
@@ -156,7 +157,7 @@ class CoordinationConfig(_Section):
     neighbour_radius_m: float = 1.5  # frontiers this close to a taken one are removed too
     # once the goal is confirmed only the agent nearest to it walks there (the team's path length counts
     # each step some agent moves); the others turn on the spot, which keeps them looking
-    single_approacher: bool = False
+    single_approacher: bool = True
 
 
 class DetectorConfig(_Section):

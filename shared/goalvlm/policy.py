@@ -802,16 +802,15 @@ class Team:
 
     def _choose_approacher(self) -> None:
         """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around."""
-        near = []
+        claims = {}
         for a in self.agents:
             a.hold_approach = False
-            goal = a.projector.confirmed
-            if goal is not None and a._pose is not None and len(goal.cells[0]):
-                r, c = a._agent_rc()
-                near.append((float(np.min(np.hypot(goal.cells[0] + 0.5 - r, goal.cells[1] + 0.5 - c))), a.agent_id, a))
-        if len(near) > 1 and self.agents[0].cfg.coordination.single_approacher:
-            for _, _, a in sorted(near, key=lambda t: (t[0], t[1]))[1:]:
-                a.hold_approach = True
+            if a.projector.confirmed is not None and a._pose is not None:
+                claims[a.agent_id] = goal_distance_cells(a._agent_rc(), a.projector.confirmed.cells)
+        lead = approacher(claims)
+        if self.agents[0].cfg.coordination.single_approacher and lead is not None:
+            for a in self.agents:
+                a.hold_approach = a.agent_id in claims and a.agent_id != lead
 
     def _share_goal(self) -> None:
         confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
@@ -829,6 +828,20 @@ class Team:
         picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
         for agent, (frontier, utility) in zip(needing, picks, strict=True):
             agent.assign(frontier, utility)
+
+
+def goal_distance_cells(agent_rc: tuple[float, float], cells: tuple[np.ndarray, np.ndarray]) -> float:
+    """Straight-line distance (cells) from a continuous ``(row, col)`` to the nearest of a goal's cells."""
+    rows, cols = (np.asarray(v) for v in cells)
+    if rows.size == 0:
+        return math.inf
+    return float(np.min(np.hypot(rows + 0.5 - agent_rc[0], cols + 0.5 - agent_rc[1])))
+
+
+def approacher(claims: dict[int, float]) -> int | None:
+    """Who walks to the team's confirmed goal: the agent nearest its goal cells (lowest id on ties)."""
+    finite = [(d, aid) for aid, d in claims.items() if math.isfinite(d)]
+    return min(finite)[1] if finite else None
 
 
 def _competes(prompt: str, noun: str) -> bool:
