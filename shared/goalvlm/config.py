@@ -98,7 +98,9 @@ class PlanningConfig(_Section):
     # does not add up); a tight band spends most of the step budget on 10-degree turns
     forward_tolerance_deg: float = Field(15.0, ge=0.0)
     short_term_goal_cells: int = 25  # clip, 1.25 m
-    stop_radius_m: float = 0.7  # STOP when this close to a confirmed goal (inside the 1.0 m success radius)
+    # STOP when this close to a confirmed goal (inside the 1.0 m success radius); train 0-15 with 0.85 / 0.9:
+    # SR 0.794 -> 0.732, SPL 0.356 -> 0.322
+    stop_radius_m: float = 0.7
     stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push
     collision_move_threshold_m: float = 0.05
     max_stuck_steps: int = 12
@@ -131,9 +133,9 @@ class PolicyConfig(_Section):
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up
     # to within inspect_radius_m of it and look around (memory_look_steps); places within inspect_skip_radius_m
-    # of one already inspected are not inspected again; 0 turns it off. Not closer: with a 68 deg vertical
-    # field of view a 1.31 m camera sees a 0.45 m high seat or table top only from 1.3 m away
-    inspect_radius_m: float = Field(1.5, ge=0.0)
+    # of one already inspected are not inspected again; 0 turns it off (train 0-15: 1.0 m gave SPL 0.356,
+    # 1.5 m -- where a 0.45 m table top is in view -- 0.338 at the same SR)
+    inspect_radius_m: float = Field(1.0, ge=0.0)
     inspect_skip_radius_m: float = Field(1.5, gt=0.0)
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
