@@ -95,7 +95,8 @@ class PlanningConfig(_Section):
     turn_deg: float = 30.0
     small_turn_deg: float = 10.0
     # walk on while the short-term goal is within this bearing (the plan is redone every step, so the error
-    # does not add up); a tight band spends most of the step budget on 10-degree turns
+    # does not add up); a tight band spends most of the step budget on 10-degree turns (train 0-15: 5 deg was
+    # part of SR 0.711 / SPL 0.270, 15 deg of 0.794 / 0.356; 25 deg on top of that gave 0.711 / 0.300)
     forward_tolerance_deg: float = Field(15.0, ge=0.0)
     short_term_goal_cells: int = 25  # clip, 1.25 m
     # STOP when this close to a confirmed goal (inside the 1.0 m success radius); train 0-15 with 0.85 / 0.9:
