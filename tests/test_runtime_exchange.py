@@ -118,9 +118,22 @@ def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_s
                         complete_seq=complete_seq, goals={1: goal})
 
     service.fused = fused(None)  # agent 1's update of step 5 is in, but not every live agent's
-    service._adopt_team_goal(5, "ep/2")
+    service._adopt_team_goal(service._step_fusion(5), "ep/2")
     assert service.policy.projector.confirmed is None
     service.fused = fused(5)
-    service._adopt_team_goal(5, "ep/2")
+    service._adopt_team_goal(service._step_fusion(5), "ep/2")
     assert service.policy.projector.confirmed.centroid_world == (1.0, 2.0)
     assert service.stats["adopted_goals"] == 1
+
+
+def test_teammate_claims_are_each_teammates_distance_to_its_own_goal_of_this_subtask():
+    from goalvlm.geometry import MapFrame
+    from goalvlm.runtime.exchange import teammate_claims
+
+    frame = MapFrame(resolution_m=0.05, size_cells=100)
+    goal = SharedGoal(task="ep/2", centroid_world=(0.0, 0.0), cells=[(50, 60)], score=0.7, n_detections=2)
+    stale = goal.model_copy(update={"task": "ep/1"})
+    poses = {0: (0.025, 0.025, 0.0), 1: (0.025, 0.025, 0.0), 2: (0.0, 0.0, 0.0)}
+    claims = teammate_claims({0: goal, 1: goal, 2: stale, 3: goal}, poses, "ep/2", frame, exclude=0)
+    # agent 1 stands in cell (50, 50), ten cells from the goal cell; 2's goal is stale, 3 has no pose
+    assert list(claims) == [1] and math.isclose(claims[1], 10.0)

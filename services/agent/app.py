@@ -51,6 +51,7 @@ from goalvlm.runtime.exchange import (
     match_assignment,
     shared_goal,
     team_goal,
+    teammate_claims,
     utilities_message,
     waypoint_cell,
 )
@@ -191,12 +192,16 @@ class AgentService:
     def _task_key(self) -> str:
         return "" if self.task is None else f"{self.task.episode_id}/{self.task.index}"
 
-    def _adopt_team_goal(self, seq: int, task: str) -> None:
-        """Take the best goal a teammate confirmed in this step when this agent has none (``Team``'s goal
-        sharing): only from this step's complete fusion, so every run of a seeded mission does the same."""
-        p = self.policy
+    def _step_fusion(self, seq: int) -> FusedMap | None:
+        """This step's complete fusion, or None: goals are shared only through it, so every run of a seeded
+        mission does the same."""
         with self.cond:
-            fused = self.fused if self._fused_of(seq) else None
+            return self.fused if self._fused_of(seq) else None
+
+    def _adopt_team_goal(self, fused: FusedMap | None, task: str) -> None:
+        """Take the best goal a teammate confirmed in this step when this agent has none (``Team``'s goal
+        sharing)."""
+        p = self.policy
         if fused is None or p.projector.confirmed is not None:
             return
         goal = team_goal(fused.goals, task, exclude=self.agent_id)
@@ -204,25 +209,16 @@ class AgentService:
             p.projector.adopt(confirmed_goal(goal, self.frame))
             self.stats["adopted_goals"] += 1
 
-    def _choose_approacher(self, seq: int, task: str) -> None:
-        """``Team``'s rule: of the agents with a confirmed goal, only the nearest walks to it. Teammates'
-        goals and poses come from this step's complete fusion (a goal a teammate adopts in this step shows
-        there one step later)."""
+    def _choose_approacher(self, fused: FusedMap | None, task: str) -> None:
+        """``Team``'s rule: of the agents with a confirmed goal, only the nearest walks to it (a goal a
+        teammate adopts in this step shows in the fusion one step later)."""
         p = self.policy
         p.hold_approach = False
         if not self.cfg.coordination.single_approacher or p.projector.confirmed is None:
             return
-        with self.cond:
-            fused = self.fused if self._fused_of(seq) else None
         claims = {self.agent_id: goal_distance_cells(p._agent_rc(), p.projector.confirmed.cells)}
         if fused is not None:
-            for aid, goal in fused.goals.items():
-                pose = fused.agent_poses.get(aid)
-                if aid == self.agent_id or goal.task != task or pose is None or not goal.cells:
-                    continue
-                rc = ((pose[1] - self.frame.oy) / self.res, (pose[0] - self.frame.ox) / self.res)  # as _agent_rc
-                cells = np.asarray(goal.cells, dtype=np.int64).reshape(-1, 2)
-                claims[aid] = goal_distance_cells(rc, (cells[:, 0], cells[:, 1]))
+            claims.update(teammate_claims(fused.goals, fused.agent_poses, task, self.frame, self.agent_id))
         p.hold_approach = approacher(claims) != self.agent_id
 
     def _fused_of(self, seq: int) -> bool:
@@ -274,8 +270,9 @@ class AgentService:
         self.stats["last_map_bytes"] = size
 
         view = self._fused_view(seq, grid)
-        self._adopt_team_goal(seq, task)
-        self._choose_approacher(seq, task)
+        fused = self._step_fusion(seq)
+        self._adopt_team_goal(fused, task)
+        self._choose_approacher(fused, task)
         need = p.needs_frontier()
         proposal = p.propose(view) if need else None
         with self.cond:

@@ -195,6 +195,10 @@ class MapFrame:
         row = np.floor((np.asarray(y) - self.oy) / self.resolution_m).astype(np.int64)
         return row, col
 
+    def world_to_rc(self, x: float, y: float) -> tuple[float, float]:
+        """World ``(x, y)`` to continuous ``(row, col)``: the cell index is its floor."""
+        return ((float(y) - self.oy) / self.resolution_m, (float(x) - self.ox) / self.resolution_m)
+
     def cell_to_world(self, row: np.ndarray | float, col: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Cell ``(row, col)`` (integer or fractional) to the world position of the cell centre."""
         x = self.ox + (np.asarray(col, dtype=np.float64) + 0.5) * self.resolution_m

@@ -90,7 +90,7 @@ class AgentState:
     detections: int = 0
     memory_hits: int = 0
     goal_detections: int = 0  # frames with a detection of the goal above the threshold (this subtask)
-    collision_resets: int = 0  # times the agent forgot its bump marks because no frontier was reachable
+    collision_resets: int = 0  # times the agent forgot its bump marks because nothing was reachable with them
     goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
     inspections: int = 0  # places a description pointed at that the agent walked up to for a closer look
@@ -158,7 +158,7 @@ class NavigationAgent:
         # set by the team: a teammate is nearer the shared confirmed goal, so this agent looks around instead
         # of walking (the team's path length counts every step any agent moves)
         self.hold_approach = False
-        self._memory_look_steps = 0
+        self._lead_look_steps = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
         self._fused: np.ndarray | None = None
@@ -199,7 +199,7 @@ class NavigationAgent:
         self._steps_since_replan = 0
         self._no_frontier_steps = 0
         self._memory_goal = None
-        self._memory_look_steps = 0
+        self._lead_look_steps = 0
         self._inspect = None
         self._inspected = []
         self._blacklist = []
@@ -347,7 +347,7 @@ class NavigationAgent:
         x, y, _ = obs.pose
         if math.hypot(cx - x, cy - y) > p.inspect_radius_m:
             self._inspect = (cx, cy)
-            self._memory_look_steps = 0
+            self._lead_look_steps = 0
             self._approach_best, self._approach_stall = math.inf, 0
             self.state.inspections += 1
 
@@ -441,11 +441,9 @@ class NavigationAgent:
         if self._team_close_seen is None:
             self._team_close_seen = self.close_seen
         frontiers = self._candidate_frontiers(fused)
-        if not frontiers and self.controller.collision.any():
+        if not frontiers and self._forget_bump_marks():
             # nothing reachable: the agent may be boxed in by its own bump marks (a teammate it bumped into
-            # has moved on since); forget them and look again before calling the map exhausted
-            self.controller.collision[:] = False
-            self.state.collision_resets += 1
+            # has moved on since); look again without them before calling the map exhausted
             frontiers = self._candidate_frontiers(fused)
         if not frontiers:
             self._last_proposal = None
@@ -618,8 +616,8 @@ class NavigationAgent:
             if near <= arrival:
                 # the remembered instance (or what the description pointed at) should be in view now: look
                 # around until the detector confirms the goal
-                self._memory_look_steps += 1
-                if self._memory_look_steps > self.cfg.policy.memory_look_steps:
+                self._lead_look_steps += 1
+                if self._lead_look_steps > self.cfg.policy.memory_look_steps:
                     self._drop_lead(source, rejected=True)
                     self.state.why = f"{source} lead not confirmed up close: explore"
                     self.state.mode = Mode.EXPLORE
@@ -639,11 +637,9 @@ class NavigationAgent:
         goal_radius = int(self.cfg.planning.stop_radius_m / self.res)
         plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0, collision=self.controller.collision,
                                  goal_radius_cells=goal_radius)
-        if not plan.reachable and self.controller.collision.any():
+        if not plan.reachable and self._forget_bump_marks():
             # the way may be shut only by bump marks (often a teammate that stood in a doorway and has moved
-            # on): forget them before giving the goal up, as propose() does for frontiers
-            self.controller.collision[:] = False
-            self.state.collision_resets += 1
+            # on): plan again without them before giving the goal up, as propose() does for frontiers
             plan = self.planner.plan(obstacle, visited, self._agent_cell(), goal > 0,
                                      collision=self.controller.collision, goal_radius_cells=goal_radius)
         self.state.why = f"approach {source} goal, {near:.2f} m (path {plan.distance_m:.2f} m)"
@@ -668,6 +664,14 @@ class NavigationAgent:
             return self._explore(obstacle, visited, rc)
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
 
+    def _forget_bump_marks(self) -> bool:
+        """Clear the controller's collision marks; False when there were none to clear."""
+        if not self.controller.collision.any():
+            return False
+        self.controller.collision[:] = False
+        self.state.collision_resets += 1
+        return True
+
     def _drop_lead(self, source: str, rejected: bool) -> None:
         """Give up the remembered instance or the description's pointer being approached."""
         if source == "memory":
@@ -677,7 +681,7 @@ class NavigationAgent:
             self._memory_goal = None
         else:
             self._inspect = None
-        self._memory_look_steps = 0
+        self._lead_look_steps = 0
 
     def _explore(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
         self.state.mode = Mode.EXPLORE
@@ -714,8 +718,7 @@ class NavigationAgent:
 
     # ------------------------------------------------------------------ helpers
     def _agent_rc(self) -> tuple[float, float]:
-        x, y, _ = self._pose
-        return ((y - self.frame.oy) / self.res, (x - self.frame.ox) / self.res)
+        return self.frame.world_to_rc(self._pose[0], self._pose[1])
 
     def _agent_cell(self) -> tuple[int, int]:
         r, c = self._agent_rc()

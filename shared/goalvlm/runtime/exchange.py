@@ -28,7 +28,7 @@ from goalvlm.messages import (
     Pose2D,
     SharedGoal,
 )
-from goalvlm.policy import Proposal
+from goalvlm.policy import Proposal, goal_distance_cells
 
 BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
 
@@ -80,6 +80,19 @@ def team_goal(goals: dict[int, SharedGoal], task: str, exclude: int) -> SharedGo
     if not mine:
         return None
     return max(mine, key=lambda item: (item[1].score, -item[0]))[1]
+
+
+def teammate_claims(goals: dict[int, SharedGoal], poses: dict[int, Pose2D], task: str, frame: MapFrame,
+                    exclude: int) -> dict[int, float]:
+    """For ``policy.approacher``: each teammate holding a goal of this subtask, and how far (cells) it stands
+    from that goal's cells, from one step's fused map (``FusedMap.goals`` and ``agent_poses``)."""
+    claims = {}
+    for aid, goal in goals.items():
+        pose = poses.get(aid)
+        if aid == exclude or goal.task != task or pose is None or not goal.cells:
+            continue
+        claims[aid] = goal_distance_cells(frame.world_to_rc(pose[0], pose[1]), confirmed_goal(goal, frame).cells)
+    return claims
 
 
 def apply_update(maps: dict[int, np.ndarray], update: MapUpdate) -> np.ndarray:
