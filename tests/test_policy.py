@@ -339,3 +339,35 @@ def test_once_the_goal_is_confirmed_only_the_nearest_agent_walks_to_it():
     assert "teammate is nearer" in team.agents[1].state.why
     _, far_moves_without, _ = walk(False)
     assert far_moves_without > 0  # without the rule both walk to it
+
+
+def test_a_goal_found_before_walking_is_stopped_at_within_the_early_stop_radius():
+    goal_id = len(world_boxes())
+
+    def approach(start: tuple[float, float, float], early_radius: float) -> tuple[float, float]:
+        cfg = small_cfg()
+        cfg.planning.early_stop_radius_m = early_radius
+        cfg.policy.start_scan_turns = 0
+        world = BoxWorld(cfg, [start])
+        det = GoalBoxDetector(goal_id)
+        agent = NavigationAgent(cfg, 0, detector=det)
+        agent.start_subtask("refrigerator")
+        for _ in range(120):
+            obs, det.ids = world.observe(0)
+            agent.perceive(obs)
+            action = agent.act()
+            if action == Action.STOP:
+                return dist_to_goal(*world.poses[0][:2]), agent.subtask_path_m
+            world.step(0, action)
+        raise AssertionError(f"no STOP ({agent.state.why})")
+
+    near = (0.45, 0.5, math.pi / 2)  # 0.8 m in front of the goal, facing it
+    d, walked = approach(near, 0.9)
+    assert walked == 0.0 and d == pytest.approx(0.8)  # inside the 1 m success radius: no step is worth it
+    d, walked = approach(near, 0.7)
+    assert walked > 0.0 and d <= 0.7 + 0.05  # with the plain stop radius it walks up first
+    cfg = small_cfg()
+    cfg.planning.early_stop_radius_m = 0.9
+    world, agents, _, stopper = run(cfg, 1, lambda: GoalBoxDetector(goal_id))  # from the other room
+    assert stopper == 0 and agents[0].subtask_path_m > cfg.planning.early_stop_path_m
+    assert dist_to_goal(*world.poses[0][:2]) <= 0.7 + 0.05  # after 1 m walked the plain stop radius holds

@@ -103,6 +103,12 @@ class PlanningConfig(_Section):
     # SR 0.794 -> 0.732, SPL 0.356 -> 0.322
     stop_radius_m: float = 0.7
     stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push
+    # until the agent has walked early_stop_path_m in the subtask it STOPs within early_stop_radius_m: a target
+    # found from (next to) the start makes every further step a large share of a short path, so SPL gains
+    # more than the wider radius risks (train 0-15: 0.7 -> 0.9 gave SR 0.794 -> 0.825, SPL 0.356 -> 0.366,
+    # and on the 15 subtasks that start within 1 m of the success region SPL 0.248 -> 0.316)
+    early_stop_radius_m: float = Field(0.9, ge=0.0)
+    early_stop_path_m: float = Field(1.0, ge=0.0)
     collision_move_threshold_m: float = 0.05
     max_stuck_steps: int = 12
     plan_window_margin_cells: int = 40

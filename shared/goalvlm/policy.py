@@ -144,6 +144,7 @@ class NavigationAgent:
         self.state = AgentState(agent_id=agent_id)
         self.res = self.frame.resolution_m
         self._pose: tuple[float, float, float] | None = None
+        self.subtask_path_m = 0.0  # how far this agent walked in the current subtask
         self._target: Frontier | None = None
         self._target_utility = 0.0
         self._steps_since_replan = 0
@@ -210,6 +211,7 @@ class NavigationAgent:
         self._approach_best = math.inf
         self._approach_stall = 0
         self.exhausted = False
+        self.subtask_path_m = 0.0
         if self.memory is not None and self.cfg.policy.use_memory:
             matches = [m for m in self.memory.query(self.state.goal_text) if not m.rejected]
             if not matches:
@@ -220,6 +222,8 @@ class NavigationAgent:
 
     # ------------------------------------------------------------------ phase 1
     def perceive(self, obs: AgentObservation) -> None:
+        if self._pose is not None:
+            self.subtask_path_m += math.hypot(obs.pose[0] - self._pose[0], obs.pose[1] - self._pose[1])
         self._pose = obs.pose
         self.state.steps += 1
         self._steps_since_replan += 1
@@ -605,7 +609,7 @@ class NavigationAgent:
         if source == "detector":
             self.state.goal_source = "detector"
             self.state.goal_world = self.projector.confirmed.centroid_world
-            if near <= self.cfg.planning.stop_radius_m:
+            if near <= self._stop_radius():
                 self.state.why = f"confirmed goal {near:.2f} m away: STOP"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         else:
@@ -663,6 +667,14 @@ class NavigationAgent:
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    def _stop_radius(self) -> float:
+        """How close to a confirmed goal is close enough: wider while the agent has hardly walked yet
+        (``PlanningConfig.early_stop_*``)."""
+        p = self.cfg.planning
+        if self.subtask_path_m <= p.early_stop_path_m:
+            return max(p.stop_radius_m, p.early_stop_radius_m)
+        return p.stop_radius_m
 
     def _forget_bump_marks(self) -> bool:
         """Clear the controller's collision marks; False when there were none to clear."""
