@@ -105,8 +105,9 @@ class PlanningConfig(_Section):
     stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push
     # until the agent has walked early_stop_path_m in the subtask it STOPs within early_stop_radius_m: a target
     # found from (next to) the start makes every further step a large share of a short path, so SPL gains
-    # more than the wider radius risks (train 0-15: 0.7 -> 0.9 gave SR 0.794 -> 0.825, SPL 0.356 -> 0.366,
-    # and on the 15 subtasks that start within 1 m of the success region SPL 0.248 -> 0.316)
+    # more than the wider radius risks (0.7 -> 0.9: train 0-15 SR 0.794 -> 0.825, SPL 0.356 -> 0.366; train
+    # 16-31 0.773 -> 0.763, 0.262 -> 0.280; on the subtasks starting within 1 m of the success region SPL
+    # 0.248 -> 0.316 and 0.124 -> 0.223; val 0.247 -> 0.253)
     early_stop_radius_m: float = Field(0.9, ge=0.0)
     early_stop_path_m: float = Field(1.0, ge=0.0)
     collision_move_threshold_m: float = 0.05
