@@ -604,8 +604,7 @@ class NavigationAgent:
         cells = cells[self.frame.in_bounds(cells[:, 0], cells[:, 1])]
         goal = np.zeros(self.frame.shape, np.uint8)
         goal[cells[:, 0], cells[:, 1]] = 1
-        d_cells = np.min(np.hypot(cells[:, 0] + 0.5 - rc[0], cells[:, 1] + 0.5 - rc[1])) if len(cells) else math.inf
-        near = d_cells * self.res
+        near = goal_distance_cells(rc, (cells[:, 0], cells[:, 1])) * self.res
         if source == "detector":
             self.state.goal_source = "detector"
             self.state.goal_world = self.projector.confirmed.centroid_world
