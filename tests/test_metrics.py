@@ -200,3 +200,22 @@ def test_results_round_trip():
         EpisodeResult("b", [_subtask("a", 0, True)])
     with pytest.raises(ValueError):
         SubtaskResult.from_dict({**_subtask("a", 0, True).to_dict(), "bogus": 1})
+
+
+def test_path_overhead_measures_teammates_walking_at_different_times():
+    from goalvlm.metrics import path_overhead, score_subtask
+
+    def subtask(moves_a, moves_b):
+        pos = np.zeros((len(moves_a) + 1, 2, 2))
+        pos[1:, 0, 0] = np.cumsum(moves_a)
+        pos[1:, 1, 1] = np.cumsum(moves_b)
+        return score_subtask(episode_id="e", position=0, category="sofa", kind="object", success=True,
+                             geodesic_start=1.0, positions=pos, per_agent_dtg=[0.0, 1.0], stop_reason="stop")
+
+    together = subtask([0.25, 0.25, 0.0], [0.25, 0.25, 0.0])  # both walk in the same steps
+    apart = subtask([0.25, 0.25, 0.0, 0.0], [0.0, 0.0, 0.25, 0.25])  # one walks while the other turns
+    assert together.agent_paths == pytest.approx([0.5, 0.5]) and together.path_length == pytest.approx(0.5)
+    assert path_overhead([together]) == pytest.approx(1.0)
+    assert path_overhead([apart]) == pytest.approx(2.0)
+    assert path_overhead([together, apart]) == pytest.approx(1.5 / 1.0)
+    assert path_overhead([subtask([0.0], [0.0])]) is None  # nobody walked

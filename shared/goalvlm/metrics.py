@@ -57,6 +57,9 @@ METRIC_DEFINITIONS: dict[str, str] = {
     "DTG_failures": "mean DTG (m) over failed subtasks only",
     "path_length": "mean team path length (m) per subtask: sum over steps of the maximum per-step displacement "
                    "across agents",
+    "path_overhead": "sum of team path lengths over the sum of the longest single-agent path of each subtask: "
+                     "1.0 when teammates walk in the same steps; above 1 what the N-agent path rule (max "
+                     "displacement per step) charges for agents walking at different times (null without data)",
     "steps": "mean number of team steps per subtask (budget 500)",
     "SR_ci95": "95 % bootstrap confidence interval of SR (percentile method, episodes resampled with replacement)",
     "SPL_ci95": "95 % bootstrap confidence interval of SPL (percentile method, episodes resampled with replacement)",
@@ -170,6 +173,7 @@ class SubtaskResult:
     num_agents: int = 1
     matched_instance: int | None = None  # instance the successful STOP was judged against
     extra: dict[str, Any] = field(default_factory=dict)  # free-form (e.g. memory used, detector calls)
+    agent_paths: list[float] = field(default_factory=list)  # each agent's own path length (m)
 
     def __post_init__(self) -> None:
         if self.position < 0:
@@ -225,11 +229,13 @@ def score_subtask(
     if steps > step_budget:
         raise ValueError(f"{steps} steps exceed the budget of {step_budget}")
     path = team_path_length(p)
+    own = np.linalg.norm(np.diff(p[..., :2], axis=0), axis=-1).sum(axis=0) if steps else np.zeros(p.shape[1])
     return SubtaskResult(
         episode_id=episode_id, position=position, category=category, kind=kind, success=bool(success),
         spl=subtask_spl(bool(success), geodesic_start, path), dtg=team_dtg(per_agent_dtg),
         geodesic_start=float(geodesic_start), path_length=path, steps=steps, stop_reason=stop_reason,
         goal_text=goal_text, num_agents=p.shape[1], matched_instance=matched_instance, extra=dict(extra or {}),
+        agent_paths=[float(v) for v in own],
     )
 
 
@@ -322,6 +328,14 @@ def _rates(items: list[SubtaskResult]) -> dict[str, float]:
     }
 
 
+def path_overhead(subtasks: Iterable[SubtaskResult]) -> float | None:
+    """Summed team path over the summed path of each subtask's farthest-walking agent (``None`` without
+    per-agent paths or walking). 1.0 for one agent, or when teammates walk in the same steps."""
+    scored = [s for s in subtasks if s.agent_paths]
+    longest = sum(max(s.agent_paths) for s in scored)
+    return float(sum(s.path_length for s in scored) / longest) if longest > 0 else None
+
+
 def aggregate(
     results: Iterable[EpisodeResult], bootstrap_samples: int = 2000, seed: int = 0, alpha: float = 0.05
 ) -> dict[str, Any]:
@@ -358,6 +372,7 @@ def aggregate(
         "DTG_unreachable": int((~finite).sum()),
         "DTG_failures": float(dtg[failed & finite].mean()) if (failed & finite).any() else 0.0,
         "path_length": float(np.mean([s.path_length for s in subtasks])),
+        "path_overhead": path_overhead(subtasks),
         "steps": float(np.mean([s.steps for s in subtasks])),
         "SR_ci95": list(bootstrap_ci(success, groups=episode_of, **ci)),
         "SPL_ci95": list(bootstrap_ci(spl, groups=episode_of, **ci)),

@@ -165,6 +165,9 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
         v = agg["failure_dtg_bands"][name]
         out.append(f"| {name} | {v['count']} | {_fmt(v['fraction'])} |")
     out += ["", "Stop reasons: " + ", ".join(f"{k} {v}" for k, v in agg["stop_reasons"].items()), ""]
+    if agg.get("path_overhead") is not None:
+        out += [f"Path: {agg['path_length']:.2f} m per subtask on average; path overhead {agg['path_overhead']:.2f} "
+                "(team path over the longest single-agent path: what walking at different times costs).", ""]
     out += ["## SR by subtask kind", "", "| kind | n | SR | SPL |", "|---|---|---|---|"]
     for k, v in agg["per_kind"].items():
         out.append(f"| {k} | {v['n']} | {_fmt(v['SR'])} | {_fmt(v['SPL'])} |")
