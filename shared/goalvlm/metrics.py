@@ -75,11 +75,11 @@ METRIC_DEFINITIONS: dict[str, str] = {
 }
 
 
-def team_path_length(positions: np.ndarray) -> float:
-    """Path length of a team: the sum over steps of the largest displacement of any agent in that step.
+def step_displacements(positions: np.ndarray) -> np.ndarray:
+    """``(T, N)``: how far each agent moved in each step.
 
     ``positions`` is ``(T+1, N, 2)`` world ``(x, y)`` of every agent before and after each of ``T`` steps;
-    ``(T+1, 2)`` is accepted for one agent. Turning in place or STOP moves nobody and adds nothing.
+    ``(T+1, 2)`` is accepted for one agent. Turning in place or STOP moves nobody.
     """
     p = np.asarray(positions, dtype=np.float64)
     if p.ndim == 2:
@@ -90,10 +90,14 @@ def team_path_length(positions: np.ndarray) -> float:
         raise ValueError("positions hold no agent")
     if not np.all(np.isfinite(p[..., :2])):
         raise ValueError("positions contain NaN or infinite values")
-    if p.shape[0] < 2:
-        return 0.0
-    step = np.linalg.norm(np.diff(p[..., :2], axis=0), axis=-1)  # (T, N)
-    return float(step.max(axis=1).sum())
+    return np.linalg.norm(np.diff(p[..., :2], axis=0), axis=-1)
+
+
+def team_path_length(positions: np.ndarray) -> float:
+    """Path length of a team: the sum over steps of the largest displacement of any agent in that step
+    (``positions`` as for ``step_displacements``)."""
+    step = step_displacements(positions)
+    return float(step.max(axis=1).sum()) if step.size else 0.0
 
 
 def team_dtg(per_agent_dtg: Sequence[float] | np.ndarray) -> float:
@@ -229,13 +233,12 @@ def score_subtask(
     if steps > step_budget:
         raise ValueError(f"{steps} steps exceed the budget of {step_budget}")
     path = team_path_length(p)
-    own = np.linalg.norm(np.diff(p[..., :2], axis=0), axis=-1).sum(axis=0) if steps else np.zeros(p.shape[1])
     return SubtaskResult(
         episode_id=episode_id, position=position, category=category, kind=kind, success=bool(success),
         spl=subtask_spl(bool(success), geodesic_start, path), dtg=team_dtg(per_agent_dtg),
         geodesic_start=float(geodesic_start), path_length=path, steps=steps, stop_reason=stop_reason,
         goal_text=goal_text, num_agents=p.shape[1], matched_instance=matched_instance, extra=dict(extra or {}),
-        agent_paths=[float(v) for v in own],
+        agent_paths=[float(v) for v in step_displacements(p).sum(axis=0)],
     )
 
 
