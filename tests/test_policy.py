@@ -371,3 +371,55 @@ def test_a_goal_found_before_walking_is_stopped_at_within_the_early_stop_radius(
     world, agents, _, stopper = run(cfg, 1, lambda: GoalBoxDetector(goal_id))  # from the other room
     assert stopper == 0 and agents[0].subtask_path_m > cfg.planning.early_stop_path_m
     assert dist_to_goal(*world.poses[0][:2]) <= 0.7 + 0.05  # after 1 m walked the plain stop radius holds
+
+
+def test_an_agent_that_could_not_reach_the_shared_goal_hands_it_to_the_teammate_holding_it():
+    from goalvlm.goal_projector import ConfirmedGoal
+
+    cfg = small_cfg()
+    world = BoxWorld(cfg, [(-2.0, 1.5, 0.0), (-2.0, -1.5, 0.0)])
+    team = Team([NavigationAgent(cfg, i) for i in range(2)])
+    team.start_subtask("refrigerator")
+    team.step([world.observe(i)[0] for i in range(2)])
+    far, near = team.agents
+    frame = far.frame
+    gx, gy = 0.45, -1.6  # nearer agent 1
+    r, c = frame.world_to_cell(gx, gy)
+    goal = ConfirmedGoal(centroid_world=(gx, gy), centroid_cell=(int(r), int(c)),
+                         cells=(np.array([int(r)]), np.array([int(c)])), score=0.9, n_detections=2)
+    far.projector.adopt(goal)
+
+    team._share_goal()
+    team._choose_approacher()
+    assert near.projector.confirmed is not None and far.hold_approach and not near.hold_approach
+
+    near._abandoned_goals.append((gx + 0.3, gy))  # it got no closer to it (the same place): dropped
+    near.projector.reset()
+    assert near.gave_up_on(goal)
+    team._share_goal()
+    team._choose_approacher()
+    assert near.projector.confirmed is None  # not adopted again
+    assert not far.hold_approach  # the agent holding it walks there now
+    team.start_subtask("refrigerator")
+    assert not near.gave_up_on(goal)  # a new subtask forgets it
+
+
+def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_up():
+    from goalvlm.goal_projector import ConfirmedGoal
+
+    cfg = small_cfg()
+    world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
+    agent = NavigationAgent(cfg, 0)
+    agent.start_subtask("refrigerator")
+    agent._scan_left = 0
+    r, c = agent.frame.world_to_cell(-2.0, 1.0)
+    goal = ConfirmedGoal(centroid_world=(-2.0, 1.0), centroid_cell=(int(r), int(c)),
+                         cells=(np.array([int(r)]), np.array([int(c)])), score=0.9, n_detections=2)
+    agent.projector.adopt(goal)
+    held = []
+    for _ in range(cfg.policy.approach_stall_steps + 5):  # its actions are never carried out: it is stuck
+        agent.perceive(world.observe(0)[0])
+        agent.act()
+        held.append(agent.projector.confirmed is not None)
+    assert all(held[:cfg.policy.approach_stall_steps]) and not held[-1]
+    assert agent.gave_up_on(goal)

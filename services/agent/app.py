@@ -205,8 +205,11 @@ class AgentService:
         if fused is None or p.projector.confirmed is not None:
             return
         goal = team_goal(fused.goals, task, exclude=self.agent_id)
-        if goal is not None:
-            p.projector.adopt(confirmed_goal(goal, self.frame))
+        if goal is None:
+            return
+        goal = confirmed_goal(goal, self.frame)
+        if not p.gave_up_on(goal):
+            p.projector.adopt(goal)
             self.stats["adopted_goals"] += 1
 
     def _choose_approacher(self, fused: FusedMap | None, task: str) -> None:

@@ -32,7 +32,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
-from goalvlm.goal_projector import GoalObservation, GoalProjector
+from goalvlm.goal_projector import ConfirmedGoal, GoalObservation, GoalProjector
 from goalvlm.language import head_noun, is_description
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
@@ -177,6 +177,9 @@ class NavigationAgent:
         self._arrival_steps = 0
         self._second_pass = False
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
+        # confirmed goals this agent could not get closer to in this subtask: not adopted from a teammate again
+        # (the teammate that holds it walks there instead of waiting on an agent that is stuck)
+        self._abandoned_goals: list[tuple[float, float]] = []
 
     # ------------------------------------------------------------------ task
     def start_subtask(self, goal_text: str) -> None:
@@ -204,6 +207,7 @@ class NavigationAgent:
         self._inspect = None
         self._inspected = []
         self._blacklist = []
+        self._abandoned_goals = []
         self._second_pass = False
         self._scan_left = self.cfg.policy.start_scan_turns
         # a new target is looked for up close again (what was seen from afar may hold it)
@@ -654,6 +658,8 @@ class NavigationAgent:
         if self._approach_stall > self.cfg.policy.approach_stall_steps or (not plan.reachable and source == "detector"):
             # not getting any closer: a false detection or an unreachable spot; forget it and explore again
             self.state.why = "goal approach stalled: dropped, exploring"
+            if source == "detector":
+                self._abandoned_goals.append(self.projector.confirmed.centroid_world)
             self.projector.reset()
             self._approach_best, self._approach_stall = math.inf, 0
             if source != "detector":
@@ -674,6 +680,12 @@ class NavigationAgent:
         if self.subtask_path_m <= p.early_stop_path_m:
             return max(p.stop_radius_m, p.early_stop_radius_m)
         return p.stop_radius_m
+
+    def gave_up_on(self, goal: ConfirmedGoal) -> bool:
+        """Whether this agent dropped ``goal`` (or one in the same place) in this subtask for getting no closer."""
+        radius = self.cfg.goal.same_place_radius_m
+        gx, gy = goal.centroid_world
+        return any(math.hypot(gx - x, gy - y) <= radius for x, y in self._abandoned_goals)
 
     def _forget_bump_marks(self) -> bool:
         """Clear the controller's collision marks; False when there were none to clear."""
@@ -832,7 +844,7 @@ class Team:
             return
         best = max(confirmed, key=lambda g: g.score)
         for a in self.agents:
-            if a.projector.confirmed is None:
+            if a.projector.confirmed is None and not a.gave_up_on(best):
                 a.projector.adopt(best)  # the team shares one confirmed goal
 
     def _allocate(self, needing: list[NavigationAgent]) -> None:
