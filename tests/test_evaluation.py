@@ -58,3 +58,28 @@ def test_compare_prints_one_row_per_run_and_rejects_missing(run_dir, tmp_path):
     assert table.count("goalvlm N=1") == 2
     with pytest.raises(ValueError, match="no results.json"):
         compare_table([tmp_path])
+
+
+def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_path):
+    from goalvlm.evaluation.report import first_divergences, paired_table
+    from goalvlm.evaluation.store import RunStore
+
+    def sub(pos, success, spl, steps):
+        return {"position": pos, "goal_text": f"goal {pos}", "geodesic_start": 2.0, "success": success,
+                "spl": spl, "steps": steps}
+
+    base, other = RunStore(tmp_path / "a"), RunStore(tmp_path / "b")
+    base.write_episode("e0", {"episode_id": "e0", "subtasks": [sub(0, True, 0.5, 40), sub(1, True, 0.4, 60)]})
+    other.write_episode("e0", {"episode_id": "e0", "subtasks": [sub(1, False, 0.0, 500), sub(0, True, 0.5, 40)]})
+    base.write_episode("e1", {"episode_id": "e1", "subtasks": [sub(0, False, 0.0, 500), sub(1, True, 0.2, 90)]})
+    other.write_episode("e1", {"episode_id": "e1", "subtasks": [sub(0, True, 0.3, 200), sub(1, False, 0.0, 9)]})
+    base.write_episode("e2", {"episode_id": "e2", "subtasks": [sub(0, True, 0.9, 12)]})
+    other.write_episode("e2", {"episode_id": "e2", "subtasks": [sub(0, True, 0.9, 12)]})
+    other.write_episode("e3", {"episode_id": "e3", "subtasks": [sub(0, True, 0.9, 12)]})  # not in the base run
+
+    diffs = first_divergences(tmp_path / "a", tmp_path / "b")
+    assert [(d["episode_id"], d["position"]) for d in diffs] == [("e0", 1), ("e1", 0)]  # e1's subtask 1 is not paired
+    table = paired_table(tmp_path / "a", tmp_path / "b")
+    assert "2 subtasks, successes +1 / -1, summed SPL change -0.10" in table
+    with pytest.raises(ValueError, match="no episodes"):
+        first_divergences(tmp_path / "a", tmp_path / "missing")

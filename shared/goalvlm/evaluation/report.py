@@ -216,12 +216,62 @@ def compare_table(folders: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def _subtask_outcomes(folder: Path) -> dict[str, list[dict[str, Any]]]:
+    """Per episode id, its subtask records in chain order."""
+    from goalvlm.evaluation.store import RunStore
+
+    if not (folder / "episodes").is_dir():
+        raise ValueError(f"{folder} has no episodes/ (run goalvlm eval --out {folder} first)")
+    records = RunStore(folder).load_episodes()
+    return {e["episode_id"]: sorted(e["subtasks"], key=lambda s: s["position"]) for e in records}
+
+
+def first_divergences(base: Path, other: Path) -> list[dict[str, Any]]:
+    """Per episode both runs hold, the first subtask whose outcome (success, SPL or steps) differs.
+
+    A subtask starts where the team stood at the end of the previous one, so after the first difference the
+    two runs play different episodes and later subtasks differ by chance. Up to the first difference both saw
+    the same start state: that subtask is a paired comparison of the two policies, the rest is not."""
+    a, b = _subtask_outcomes(base), _subtask_outcomes(other)
+    out = []
+    for episode in sorted(set(a) & set(b)):
+        for sa, sb in zip(a[episode], b[episode], strict=False):
+            if (sa["success"], sa["steps"], round(sa["spl"], 9)) != (sb["success"], sb["steps"], round(sb["spl"], 9)):
+                out.append({"episode_id": episode, "position": sa["position"], "goal_text": sa["goal_text"],
+                            "geodesic_start": sa["geodesic_start"], "base": sa, "other": sb})
+                break
+    return out
+
+
+def paired_table(base: Path, other: Path) -> str:
+    diffs = first_divergences(base, other)
+    gained = sum(d["other"]["success"] and not d["base"]["success"] for d in diffs)
+    lost = sum(d["base"]["success"] and not d["other"]["success"] for d in diffs)
+    d_spl = sum(d["other"]["spl"] - d["base"]["spl"] for d in diffs)
+    lines = [f"First divergence per episode, {base} -> {other}: {len(diffs)} subtasks, successes "
+             f"+{gained} / -{lost}, summed SPL change {d_spl:+.2f}", "",
+             "| episode | subtask | goal | l (m) | success | SPL | steps |", "|---|---|---|---|---|---|---|"]
+    for d in diffs:
+        x, y = d["base"], d["other"]
+        lines.append(f"| {d['episode_id']} | {d['position']} | {d['goal_text']} | {_fmt(d['geodesic_start'], 1)} | "
+                     f"{x['success']} -> {y['success']} | {_fmt(x['spl'], 2)} -> {_fmt(y['spl'], 2)} | "
+                     f"{x['steps']} -> {y['steps']} |")
+    return "\n".join(lines)
+
+
 def compare_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="goalvlm eval compare", description="side-by-side table of eval runs")
     p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--paired", action="store_true",
+                   help="also list, per episode, the first subtask where each run differs from the first run "
+                        "(the only subtasks both played from the same start state)")
     args = p.parse_args(argv)
     try:
         print(compare_table(args.runs))
+        if args.paired:
+            for other in args.runs[1:]:
+                print()
+                print(paired_table(args.runs[0], other))
     except ValueError as exc:
         print(f"goalvlm eval compare: {exc}", file=sys.stderr)
         return 2
