@@ -423,3 +423,19 @@ def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_
         held.append(agent.projector.confirmed is not None)
     assert all(held[:cfg.policy.approach_stall_steps]) and not held[-1]
     assert agent.gave_up_on(goal)
+
+
+def test_the_goal_wall_check_ignores_tall_cells_where_an_agent_has_stood():
+    cfg = small_cfg()
+    agent = NavigationAgent(cfg, 0)
+    tall = np.zeros(agent.frame.shape, bool)
+    stood = agent.frame.world_to_cell(1.0, 0.0)
+    wall = agent.frame.world_to_cell(2.5, 0.0)
+    agent.trail[int(stood[0]), int(stood[1])] = True
+    for r, c in (stood, wall):
+        tall[int(r) - 2:int(r) + 3, int(c) - 2:int(c) + 3] = True  # a body-sized blob on each
+    blockers = agent._goal_sight_blockers(tall)
+    assert not blockers[int(stood[0]) - 2:int(stood[0]) + 3, int(stood[1]) - 2:int(stood[1]) + 3].any()
+    assert blockers[int(wall[0]) - 2:int(wall[0]) + 3, int(wall[1]) - 2:int(wall[1]) + 3].all()
+    cfg.goal.wall_check_skips_trails = False
+    assert np.array_equal(agent._goal_sight_blockers(tall), tall)

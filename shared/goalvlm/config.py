@@ -60,6 +60,10 @@ class GoalConfig(_Section):
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
     floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
+    # the goal's wall check ignores tall cells within an agent body of where any agent has stood: nothing
+    # static is there, so they are a teammate's body mapped when it stood there (train 0-15 / 16-31 paired,
+    # first differing subtasks: successes +3 / -1 and +0 / -0, SPL +0.55 and +1.57)
+    wall_check_skips_trails: bool = True
     success_radius_m: float = 1.0
     # a description goal ("the small grey rug next to the bed") is also prompted by its head noun ("rug"): a
     # goal detection counts only where the head noun is detected on the same mask and the description

@@ -173,6 +173,7 @@ class NavigationAgent:
         # map's VISITED channel is wider than that and would erase collision marks right in front of the agent)
         self.trail = np.zeros(self.frame.shape, bool)
         self._team_trail: np.ndarray | None = None
+        self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
         self._arrival_steps = 0
         self._second_pass = False
@@ -244,7 +245,8 @@ class NavigationAgent:
         obstacle = self.map.grid[TALL] > 0.5
         goal_obs = None
         if best is not None:
-            goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
+            goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics,
+                                              self._goal_sight_blockers(obstacle),
                                               camera_height_m=obs.camera_height_m)
         if best is not None:
             self.state.goal_detections += 1
@@ -271,6 +273,15 @@ class NavigationAgent:
         confidence = self._step_confidence(best)
         self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
                               camera_height_m=obs.camera_height_m)
+
+    def _goal_sight_blockers(self, tall: np.ndarray) -> np.ndarray:
+        """The tall cells that may hide the goal from the agent: none within an agent radius of where an agent
+        has stood, where nothing static can be -- a teammate's body mapped there would veto every later sighting
+        through that spot, often of the goal the teammate stood next to."""
+        if not self.cfg.goal.wall_check_skips_trails:
+            return tall
+        trail = self.trail if self._team_trail is None else self._team_trail
+        return tall & ~(cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0)
 
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
         """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
@@ -790,8 +801,7 @@ class Team:
         self.agents = agents
         self.allocation = allocation
         self.fused: np.ndarray | None = None
-        radius = int(math.ceil(agents[0].cfg.planning.agent_radius_m / agents[0].res)) + 2
-        self._body_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        self._body_kernel = body_kernel(agents[0].cfg)
         for a in agents:
             a.team_exhausted = self._all_exhausted  # one agent out of frontiers does not end the team's search
 
@@ -854,6 +864,12 @@ class Team:
         picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
         for agent, (frontier, utility) in zip(needing, picks, strict=True):
             agent.assign(frontier, utility)
+
+
+def body_kernel(cfg: GoalVLMConfig) -> np.ndarray:
+    """The disc an agent's body covers around its centre cell, with 2 cells to spare for mapping noise."""
+    radius = int(math.ceil(cfg.planning.agent_radius_m / cfg.mapping.resolution_m)) + 2
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def goal_distance_cells(agent_rc: tuple[float, float], cells: tuple[np.ndarray, np.ndarray]) -> float:
