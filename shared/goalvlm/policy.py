@@ -173,6 +173,7 @@ class NavigationAgent:
         # map's VISITED channel is wider than that and would erase collision marks right in front of the agent)
         self.trail = np.zeros(self.frame.shape, bool)
         self._team_trail: np.ndarray | None = None
+        self._team_bodies: np.ndarray | None = None  # the team trail grown by a body, when the team has it
         self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
         self._arrival_steps = 0
@@ -280,8 +281,11 @@ class NavigationAgent:
         through that spot, often of the goal the teammate stood next to."""
         if not self.cfg.goal.wall_check_skips_trails:
             return tall
-        trail = self.trail if self._team_trail is None else self._team_trail
-        return tall & ~(cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0)
+        bodies = self._team_bodies
+        if bodies is None:
+            trail = self.trail if self._team_trail is None else self._team_trail
+            bodies = cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0
+        return tall & ~bodies
 
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
         """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
@@ -820,14 +824,18 @@ class Team:
         self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
         close = np.logical_or.reduce([a.close_seen for a in self.agents])
         trail = np.logical_or.reduce([a.trail for a in self.agents])
+        bodies = None
         if len(self.agents) > 1:
             # agents see each other and map each other's bodies as obstacles; nothing static can stand within
-            # an agent radius of where an agent's centre has been, so those cells are cleared
+            # an agent radius of where an agent's centre has been, so those cells are cleared (here, and in
+            # each agent's goal wall check of the next step)
+            bodies = cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0
             self.fused = self.fused.copy()
-            self.fused[OBSTACLE][cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0] = 0.0
+            self.fused[OBSTACLE][bodies] = 0.0
         for a in self.agents:
             a._team_close_seen = close
             a._team_trail = trail
+            a._team_bodies = bodies
         # a goal confirmed by one agent is known to all (shared fused map and memory)
         self._share_goal()
         needing = [a for a in self.agents if a.needs_frontier()]

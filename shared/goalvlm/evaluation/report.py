@@ -218,8 +218,6 @@ def compare_table(folders: list[Path]) -> str:
 
 def _subtask_outcomes(folder: Path) -> dict[str, list[dict[str, Any]]]:
     """Per episode id, its subtask records in chain order."""
-    from goalvlm.evaluation.store import RunStore
-
     if not (folder / "episodes").is_dir():
         raise ValueError(f"{folder} has no episodes/ (run goalvlm eval --out {folder} first)")
     records = RunStore(folder).load_episodes()
