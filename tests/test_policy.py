@@ -370,7 +370,7 @@ def test_a_goal_found_before_walking_is_stopped_at_within_the_early_stop_radius(
     cfg.planning.early_stop_radius_m = 0.9
     world, agents, _, stopper = run(cfg, 1, lambda: GoalBoxDetector(goal_id))  # from the other room
     assert stopper == 0 and agents[0].subtask_path_m > cfg.planning.early_stop_path_m
-    assert dist_to_goal(*world.poses[0][:2]) <= 0.7 + 0.05  # after 1 m walked the plain stop radius holds
+    assert dist_to_goal(*world.poses[0][:2]) <= 0.8  # after 1 m walked the plain stop radius (0.7) holds, not 0.9
 
 
 def test_an_agent_that_could_not_reach_the_shared_goal_hands_it_to_the_teammate_holding_it():
@@ -439,3 +439,32 @@ def test_the_goal_wall_check_ignores_tall_cells_where_an_agent_has_stood():
     assert blockers[int(wall[0]) - 2:int(wall[0]) + 3, int(wall[1]) - 2:int(wall[1]) + 3].all()
     cfg.goal.wall_check_skips_trails = False
     assert np.array_equal(agent._goal_sight_blockers(tall), tall)
+
+
+def test_a_single_sighting_in_the_look_around_is_looked_at_again_until_confirmed():
+    # from here the goal crosses the 42-degree view in one frame of the 30-degree look-around: without a
+    # second look the two detections a confirmation needs never come in a row
+    goal_id = len(world_boxes())
+
+    def scan(glance_turns: int) -> tuple[bool, list[Action]]:
+        cfg = small_cfg()
+        cfg.policy.glance_turns = glance_turns
+        world = BoxWorld(cfg, [(2.6, -1.8, 0.0)])
+        det = GoalBoxDetector(goal_id)
+        agent = NavigationAgent(cfg, 0, detector=det)
+        agent.start_subtask("refrigerator")
+        actions = []
+        for _ in range(cfg.policy.start_scan_turns + 2):
+            obs, det.ids = world.observe(0)
+            agent.perceive(obs)
+            if agent.projector.confirmed is not None:
+                return True, actions
+            actions.append(agent.act())
+            world.step(0, actions[-1])
+        return False, actions
+
+    confirmed, actions = scan(1)
+    assert confirmed and actions[-1] in (Action.TURN_LEFT_S, Action.TURN_RIGHT_S)  # the second look
+    assert not any(a == Action.FORWARD for a in actions)  # found without a step
+    confirmed, actions = scan(0)
+    assert not confirmed

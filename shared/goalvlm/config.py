@@ -163,6 +163,10 @@ class PolicyConfig(_Section):
     # turn on the spot at the start of every subtask (12 x 30 deg = a full turn): a target in view of where
     # the team stands is found before anyone moves, and turning costs steps, not path length (SPL)
     start_scan_turns: int = Field(12, ge=0)
+    # small turns towards an unconfirmed detection of the goal before going on (0 turns it off): a confirmation
+    # needs two detections in a row, and a 30-degree turn moves most things out of the 42-degree view (train
+    # 0-15 / 16-31 paired, first differing subtasks: successes +0 / -1 and +2 / -1, SPL +1.28 and +0.08)
+    glance_turns: int = Field(1, ge=0)
     step_budget: int = 500
 
 

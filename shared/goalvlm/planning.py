@@ -525,6 +525,16 @@ class Controller:
         self.collision[rows[ok], cols[ok]] = True
         self.collision[int(math.floor(r)), int(math.floor(c))] = False
 
+    def record_turn(self, action: Action, agent_rc: tuple[float, float], heading: float) -> Action:
+        """Record a turn the caller chose itself this step (after ``update``), in place of what ``act`` chose."""
+        if not action.is_turn:
+            raise ValueError(f"record_turn() takes a turn, got {action.name}")
+        self._updated = False
+        self._last_turn_sign = action.turn_sign()
+        self._last_pose = (float(agent_rc[0]), float(agent_rc[1]), float(heading))
+        self._last_action = action
+        return action
+
     def bearing(self, agent_rc: tuple[float, float], heading: float, target: tuple[int, int]) -> float:
         d_row = target[0] + 0.5 - agent_rc[0]
         d_col = target[1] + 0.5 - agent_rc[1]

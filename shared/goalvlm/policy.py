@@ -160,6 +160,10 @@ class NavigationAgent:
         # of walking (the team's path length counts every step any agent moves)
         self.hold_approach = False
         self._lead_look_steps = 0
+        # where this step's unconfirmed detection of the goal lies, and how many steps were spent looking
+        # back at sightings in a row (a 30-degree turn moves most things out of a 42-degree view)
+        self._sighting: tuple[float, float] | None = None
+        self._glances = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
         self._fused: np.ndarray | None = None
@@ -260,6 +264,9 @@ class NavigationAgent:
             confirmed = self.projector.confirmed
         else:
             confirmed = self.projector.observe(best.score if best is not None else 0.0, goal_obs)
+        self._sighting = None
+        if confirmed is None and goal_obs is not None and goal_obs.accepted and self.projector.streak_length:
+            self._sighting = goal_obs.centroid_world
         if confirmed is not None:
             self.state.goal_world = confirmed.centroid_world
             self.state.goal_source = "detector"
@@ -597,10 +604,28 @@ class NavigationAgent:
             action = Action.TURN_LEFT
         else:
             action = self._explore(obstacle, visited, rc)
+        if action in (Action.TURN_LEFT, Action.TURN_RIGHT):
+            action = self._glance(rc) or action
         self.state.last_action = action
         if action == Action.STOP:
             self.state.mode = Mode.STOP
         return action
+
+    def _glance(self, rc: tuple[float, float]) -> Action | None:
+        """Instead of a 30-degree turn, look again at a detection of the goal that is not confirmed yet: a
+        small turn towards it, so the next frame holds it too (``PolicyConfig.glance_turns``). Confirmation
+        needs consecutive detections, and a 30-degree turn moves most things out of the 42-degree view."""
+        if self._sighting is None or self.projector.confirmed is not None:
+            self._glances = 0
+            return None
+        if self._glances >= self.cfg.policy.glance_turns:
+            return None
+        self._glances += 1
+        x, y, th = self._pose
+        bearing = wrap_angle(math.atan2(self._sighting[1] - y, self._sighting[0] - x) - th)
+        self.state.why = "a sighting of the goal: looking again"
+        action = Action.TURN_LEFT_S if bearing >= 0 else Action.TURN_RIGHT_S
+        return self.controller.record_turn(action, rc, th)
 
     def _approach_target(self) -> tuple[str, np.ndarray] | None:
         """The goal cells to approach: the confirmed detection, else a remembered instance."""
