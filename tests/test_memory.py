@@ -131,3 +131,19 @@ def test_head_noun_of_a_description_picks_the_named_object_not_the_relation():
     mem.mark_rejected(fridge)
     assert [e.label for e in mem.query_head_noun(goal)] == ["washing machine"]
     assert mem.query_head_noun("the blue vase on the table") == []
+
+
+def test_of_several_remembered_instances_a_description_picks_the_one_beside_what_it_names(encoder):
+    mem = ObjectMemory(encoder, relation_radius_m=2.0)
+    brightest = mem.add("ceiling light", 0.0, 0.0, 0.95)
+    beside_bed = mem.add("ceiling light", 6.0, 0.0, 0.6)
+    mem.add("bed", 7.2, 0.8, 0.9)
+    mem.add("bed", 0.0, 9.0, 0.9)  # another bed, far from both lights
+    goal = "the gold ceiling light next to the bed in the bedroom"
+    assert [e.entry_id for e in mem.query_head_noun(goal)] == [beside_bed.entry_id, brightest.entry_id]
+    # with nothing the description names nearby, the best-scored instance comes first
+    assert mem.query_head_noun("the gold ceiling light next to the sofa")[0].entry_id == brightest.entry_id
+    mem.mark_rejected(beside_bed)
+    assert [e.entry_id for e in mem.query_head_noun(goal)] == [brightest.entry_id]
+    with pytest.raises(ValueError):
+        ObjectMemory(encoder, relation_radius_m=0.0)

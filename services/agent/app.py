@@ -361,7 +361,8 @@ def memory_factory(cfg: GoalVLMConfig):
     from goalvlm.text import get_text_encoder
 
     encoder = get_text_encoder()
-    return lambda: ObjectMemory(encoder, match_threshold=cfg.policy.memory_match_threshold)
+    return lambda: ObjectMemory(encoder, match_threshold=cfg.policy.memory_match_threshold,
+                                relation_radius_m=cfg.policy.memory_relation_radius_m)
 
 
 def run(cfg: GoalVLMConfig, host: str | None = None, port: int | None = None, log_level: str = "info") -> int:

@@ -141,6 +141,9 @@ class PolicyConfig(_Section):
         ]
     )
     memory_match_threshold: float = 0.80
+    # a description's remembered instances are ranked by the other labels it names seen within this radius
+    # ("the lamp next to the bed": the lamp with a bed beside it)
+    memory_relation_radius_m: float = Field(2.0, gt=0)
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up

@@ -62,6 +62,7 @@ class ObjectMemory:
         match_threshold: float = 0.8,
         merge_radius_m: float = 1.0,
         min_score: float = 0.3,
+        relation_radius_m: float = 2.0,
     ) -> None:
         if not -1.0 <= match_threshold <= 1.0:
             raise ValueError(f"match_threshold is a cosine similarity in [-1, 1], got {match_threshold}")
@@ -71,6 +72,9 @@ class ObjectMemory:
         self.match_threshold = float(match_threshold)
         self.merge_radius_m = float(merge_radius_m)
         self.min_score = float(min_score)
+        if not relation_radius_m > 0:
+            raise ValueError(f"relation_radius_m must be positive, got {relation_radius_m}")
+        self.relation_radius_m = float(relation_radius_m)
         self._entries: dict[int, MemoryEntry] = {}
         self._next_id = 0
 
@@ -160,7 +164,9 @@ class ObjectMemory:
     def query_head_noun(self, goal_text: str) -> list[MemoryEntry]:
         """Entries whose label is the object a language description names: among the labels written out in
         the description, the one mentioned first ("the silver refrigerator next to the washing machine" ->
-        refrigerator, not washing machine). Best first by score. Approach then confirms or rejects them."""
+        refrigerator, not washing machine). Best first by how many of the other labels the description names
+        have an entry within ``relation_radius_m`` ("the gold ceiling light next to the bed": the ceiling light
+        with a bed beside it, of the eight seen), then by score. Approach then confirms or rejects them."""
         text = f" {_normalise_label(goal_text)} "
         positions = {}
         for e in self._entries.values():
@@ -173,7 +179,13 @@ class ObjectMemory:
             return []
         head = min(positions, key=lambda label: (positions[label], -len(label)))
         hits = [e for e in self._entries.values() if not e.rejected and e.label == head]
-        hits.sort(key=lambda e: (-e.score, e.entry_id))
+        landmarks = [e for e in self._entries.values() if not e.rejected and e.label in positions and e.label != head]
+
+        def support(entry: MemoryEntry) -> int:
+            return len({m.label for m in landmarks
+                        if math.hypot(m.x - entry.x, m.y - entry.y) <= self.relation_radius_m})
+
+        hits.sort(key=lambda e: (-support(e), -e.score, e.entry_id))
         return hits
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:

@@ -69,7 +69,8 @@ def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
     if hasattr(detector, "seed"):
         detector.seed = int(seed)  # the sim detector's noise is a pure function of (seed, frame, prompt)
     reasoner = make_reasoner(cfg.reasoner) if cfg.policy.name == "goalvlm" and cfg.policy.use_reasoning else None
-    memory = ObjectMemory(get_text_encoder(), match_threshold=cfg.policy.memory_match_threshold)
+    memory = ObjectMemory(get_text_encoder(), match_threshold=cfg.policy.memory_match_threshold,
+                          relation_radius_m=cfg.policy.memory_relation_radius_m)
     frame = MapFrame.from_config(cfg.mapping)
     agents = [NavigationAgent(cfg, i, detector=detector, reasoner=reasoner, memory=memory, frame=frame, seed=seed)
               for i in range(num_agents)]
