@@ -468,3 +468,37 @@ def test_a_single_sighting_in_the_look_around_is_looked_at_again_until_confirmed
     assert not any(a == Action.FORWARD for a in actions)  # found without a step
     confirmed, actions = scan(0)
     assert not confirmed
+
+
+def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
+    from goalvlm.memory import ObjectMemory
+
+    class ExactWords:
+        """Identical texts match, nothing else does."""
+
+        def __init__(self):
+            self.index: dict[str, int] = {}
+
+        def encode(self, texts):
+            out = np.zeros((len(texts), 16), np.float32)
+            for k, t in enumerate(texts):
+                out[k, self.index.setdefault(t, len(self.index))] = 1.0
+            return out
+
+    cfg = small_cfg()
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    entry = memory.add("refrigerator", 2.5, 1.5, 0.9)
+    world = BoxWorld(cfg, [(-2.0, -1.0, 0.0), (-2.0, -0.4, 0.0)])
+    agents = [NavigationAgent(cfg, i, memory=memory) for i in range(2)]
+    for agent in agents:
+        agent.start_subtask("refrigerator")
+        agent._scan_left = 0
+    assert all(agent._memory_goal is entry for agent in agents)
+    agents[0].perceive(world.observe(0)[0])
+    agents[0].act()
+    assert agents[0]._memory_goal is entry and agents[0].state.mode == Mode.APPROACH
+    memory.mark_rejected(entry)  # what agent 1 does after looking around there without finding the goal
+    agents[0].perceive(world.observe(0)[0])
+    agents[0].act()
+    assert agents[0]._memory_goal is None and agents[0].state.mode == Mode.EXPLORE
+    assert agents[0].state.memory_rejections == 0  # its teammate's rejection, not counted twice

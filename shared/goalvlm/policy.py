@@ -633,6 +633,9 @@ class NavigationAgent:
         if confirmed is not None:
             rows, cols = confirmed.cells
             return "detector", np.stack([rows, cols], axis=1)
+        if self._memory_goal is not None and self._memory_goal.rejected:
+            # a teammate sharing this memory got there first and did not find the goal: no second look
+            self._drop_lead("memory", rejected=False)
         if self._memory_goal is not None:
             r, c = self.frame.world_to_cell(self._memory_goal.x, self._memory_goal.y)
             return "memory", np.array([[int(r), int(c)]])
