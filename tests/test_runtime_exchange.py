@@ -126,6 +126,37 @@ def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_s
     assert service.stats["adopted_goals"] == 1
 
 
+def test_a_distributed_agent_keeps_the_team_trail_from_the_teammates_poses_in_the_fusion():
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.messages import FusedMap
+    from goalvlm.policy import NavigationAgent
+    from goalvlm.runtime.settings import RuntimeSettings
+
+    from services.agent.app import AgentService
+
+    cfg = GoalVLMConfig()
+    service = AgentService(cfg, RuntimeSettings(), node=None, agent_id=0)
+    service.policy = NavigationAgent(cfg, 0)
+    channels = np.zeros((3, 4, 4), np.uint8)
+    for step, teammate_xy in enumerate([(1.0, 2.0), (1.25, 2.0)]):
+        fused = FusedMap(version=1, resolution_m=0.05, channel_names=["obstacle", "explored", "visited"],
+                         channels=channels, contributors=[0, 1], contributor_seqs={0: step, 1: step},
+                         complete_seq=step, agent_poses={0: (-3.0, 0.0, 0.0), 1: (*teammate_xy, 0.0)})
+        service._follow_teammates(fused)
+    trail = service.policy._team_trail
+    frame = service.frame
+    for x in (1.0, 1.25):
+        assert trail[tuple(int(v) for v in frame.world_to_cell(x, 2.0))]
+    assert not trail[tuple(int(v) for v in frame.world_to_cell(-3.0, 0.0))]  # its own pose comes from its trail
+    assert trail.sum() == 2
+    # a tall cell where the teammate stood no longer hides a goal from this agent (Team's rule, in process)
+    tall = np.zeros(frame.shape, bool)
+    tall[frame.world_to_cell(1.0, 2.0)] = True
+    assert not service.policy._goal_sight_blockers(tall).any()
+    service._follow_teammates(None)  # a step without a complete fusion keeps what was seen
+    assert service.policy._team_trail.sum() == 2
+
+
 def test_teammate_claims_are_each_teammates_distance_to_its_own_goal_of_this_subtask():
     from goalvlm.geometry import MapFrame
     from goalvlm.runtime.exchange import teammate_claims

@@ -79,6 +79,9 @@ class AgentService:
         self.fusion_alive = False
         self.resync = True
         self.policy: NavigationAgent | None = None
+        # where teammates have stood in this episode (the fusion's poses, step by step): with this agent's own
+        # trail, the team trail Team keeps in process, for the planner's visited cells and the goal wall check
+        self.teammate_trail = np.zeros(self.frame.shape, bool)
         self.task: Task | None = None
         self.episode_first_seq = 0
         self.last_sent: np.ndarray | None = None
@@ -164,6 +167,7 @@ class AgentService:
             self.policy = NavigationAgent(self.cfg, self.agent_id, detector=self.detector, reasoner=self.reasoner,
                                           memory=memory, frame=self.frame, seed=self.cfg.sim.seed)
             self.last_sent = None
+            self.teammate_trail = np.zeros(self.frame.shape, bool)
             self.episode_first_seq = self.last_seq + 1 if self.stats["steps"] else 0
         self.policy.start_subtask(task.goal_text)
         self.task = task
@@ -197,6 +201,17 @@ class AgentService:
         mission does the same."""
         with self.cond:
             return self.fused if self._fused_of(seq) else None
+
+    def _follow_teammates(self, fused: FusedMap | None) -> None:
+        """Mark the cells teammates stand on in this step's fusion into the team trail (``Team`` does the
+        same from its agents' trails)."""
+        p = self.policy
+        if fused is not None:
+            for agent, (x, y, _) in fused.agent_poses.items():
+                r, c = self.frame.world_to_cell(x, y)
+                if agent != self.agent_id and self.frame.in_bounds(r, c):
+                    self.teammate_trail[int(r), int(c)] = True
+        p._team_trail = p.trail | self.teammate_trail
 
     def _adopt_team_goal(self, fused: FusedMap | None, task: str) -> None:
         """Take the best goal a teammate confirmed in this step when this agent has none (``Team``'s goal
@@ -274,6 +289,7 @@ class AgentService:
 
         view = self._fused_view(seq, grid)
         fused = self._step_fusion(seq)
+        self._follow_teammates(fused)
         self._adopt_team_goal(fused, task)
         self._choose_approacher(fused, task)
         need = p.needs_frontier()
