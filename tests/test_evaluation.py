@@ -64,9 +64,9 @@ def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_pat
     from goalvlm.evaluation.report import first_divergences, paired_table
     from goalvlm.evaluation.store import RunStore
 
-    def sub(pos, success, spl, steps):
+    def sub(pos, success, spl, steps, agent_paths=(3.0, 1.0)):
         return {"position": pos, "goal_text": f"goal {pos}", "geodesic_start": 2.0, "success": success,
-                "spl": spl, "steps": steps}
+                "spl": spl, "steps": steps, "agent_paths": list(agent_paths)}
 
     base, other = RunStore(tmp_path / "a"), RunStore(tmp_path / "b")
     base.write_episode("e0", {"episode_id": "e0", "subtasks": [sub(0, True, 0.5, 40), sub(1, True, 0.4, 60)]})
@@ -76,10 +76,15 @@ def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_pat
     base.write_episode("e2", {"episode_id": "e2", "subtasks": [sub(0, True, 0.9, 12)]})
     other.write_episode("e2", {"episode_id": "e2", "subtasks": [sub(0, True, 0.9, 12)]})
     other.write_episode("e3", {"episode_id": "e3", "subtasks": [sub(0, True, 0.9, 12)]})  # not in the base run
+    # the same result, but the teammate walked elsewhere: the next subtask starts from another state
+    base.write_episode("e4", {"episode_id": "e4", "subtasks": [sub(0, True, 0.5, 40), sub(1, True, 0.6, 20)]})
+    other.write_episode("e4", {"episode_id": "e4", "subtasks": [sub(0, True, 0.5, 40, (3.0, 2.5)),
+                                                                 sub(1, False, 0.0, 500)]})
 
     diffs = first_divergences(tmp_path / "a", tmp_path / "b")
-    assert [(d["episode_id"], d["position"]) for d in diffs] == [("e0", 1), ("e1", 0)]  # e1's subtask 1 is not paired
+    # e1's subtask 1 is not paired, nor is e4's
+    assert [(d["episode_id"], d["position"]) for d in diffs] == [("e0", 1), ("e1", 0), ("e4", 0)]
     table = paired_table(tmp_path / "a", tmp_path / "b")
-    assert "2 subtasks, successes +1 / -1, summed SPL change -0.10" in table
+    assert "3 subtasks, successes +1 / -1, summed SPL change -0.10" in table
     with pytest.raises(ValueError, match="no episodes"):
         first_divergences(tmp_path / "a", tmp_path / "missing")

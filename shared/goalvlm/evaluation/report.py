@@ -224,8 +224,16 @@ def _subtask_outcomes(folder: Path) -> dict[str, list[dict[str, Any]]]:
     return {e["episode_id"]: sorted(e["subtasks"], key=lambda s: s["position"]) for e in records}
 
 
+def _outcome(subtask: dict[str, Any]) -> tuple:
+    """What must match for two runs to leave a subtask in the same state: its result, its start distance, and
+    how far each agent walked (a teammate that walked elsewhere changes the next subtask's start, even when
+    success, SPL and steps are the same). Rounded, so runs from other machines pair."""
+    return (subtask["success"], subtask["steps"], round(subtask["spl"], 9), round(subtask["geodesic_start"], 6),
+            tuple(round(p, 6) for p in subtask.get("agent_paths") or ()))
+
+
 def first_divergences(base: Path, other: Path) -> list[dict[str, Any]]:
-    """Per episode both runs hold, the first subtask whose outcome (success, SPL or steps) differs.
+    """Per episode both runs hold, the first subtask whose outcome (``_outcome``) differs.
 
     A subtask starts where the team stood at the end of the previous one, so after the first difference the
     two runs play different episodes and later subtasks differ by chance. Up to the first difference both saw
@@ -234,7 +242,7 @@ def first_divergences(base: Path, other: Path) -> list[dict[str, Any]]:
     out = []
     for episode in sorted(set(a) & set(b)):
         for sa, sb in zip(a[episode], b[episode], strict=False):
-            if (sa["success"], sa["steps"], round(sa["spl"], 9)) != (sb["success"], sb["steps"], round(sb["spl"], 9)):
+            if _outcome(sa) != _outcome(sb):
                 out.append({"episode_id": episode, "position": sa["position"], "goal_text": sa["goal_text"],
                             "geodesic_start": sa["geodesic_start"], "base": sa, "other": sb})
                 break
