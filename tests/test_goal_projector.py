@@ -230,3 +230,24 @@ def test_a_mask_too_small_to_erode_is_projected_whole(cfg, intr):
     assert 0 < mask.sum() < 30
     obs = GoalProjector(cfg, SemanticMap(cfg).frame).project(mask, depth, pose, intr)
     assert obs is not None and obs.accepted and obs.n_inliers > 0
+
+
+def test_a_ray_grazing_the_wall_a_picture_hangs_on_is_blocked_only_under_the_old_rule(cfg, intr):
+    wall = Box(-1.0, 1.0, 8.0, 1.1, 0.0, 2.5)
+    picture = Box(3.7, 0.97, 4.3, 1.0, 0.9, 1.5)
+    pose = (0.0, 0.7, math.atan2(0.27, 4.0))  # 0.3 m from the wall, looking along it at the picture
+    depth, ids = render_depth(intr, pose, cfg.camera.height_m, [wall, picture])
+    smap = SemanticMap(cfg)
+    smap.update(depth, pose, intr)
+    # depth noise and cell quantisation spread a mapped wall a cell or two into the room
+    spread = cv2.dilate(smap.obstacle_mask().astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    projector = GoalProjector(cfg, smap.frame)
+    mask = ids == 2
+    assert mask.sum() > 20
+    assert projector.project(mask, depth, pose, intr, spread).rejected_reason == REJECT_BEHIND_WALL
+    assert projector.project(mask, depth, pose, intr, spread, walls_crossed_only=True).accepted
+    # a reflection seen through a wall crosses it, and is still rejected under the new rule
+    pose = (0.3, -0.4, 0.0)
+    smap, mirror, reflected, _ = _mirror_scene(cfg, intr, pose)
+    obs = projector.project(mirror, reflected, pose, intr, smap.obstacle_mask(), walls_crossed_only=True)
+    assert obs.rejected_reason == REJECT_BEHIND_WALL

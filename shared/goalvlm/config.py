@@ -64,6 +64,10 @@ class GoalConfig(_Section):
     # static is there, so they are a teammate's body mapped when it stood there (train 0-15 / 16-31 paired,
     # first differing subtasks: successes +3 / -1 and +0 / -0, SPL +0.55 and +1.57)
     wall_check_skips_trails: bool = True
+    # the goal's wall check counts only obstacles a ray passes through and comes out of: rays grazing the wall
+    # a mirror hangs on run through wall cells up to it (train 0-15 paired against a79f1de: 2 subtasks,
+    # successes +1 / -0, SPL +0.02; train 16-31, with a79f1de's change, against f806e46: 12, +2 / -0, +0.93)
+    wall_check_crossed_only: bool = True
     success_radius_m: float = 1.0
     # a description goal ("the small grey rug next to the bed") is also prompted by its head noun ("rug"): a
     # goal detection counts only where the head noun is detected on the same mask and the description

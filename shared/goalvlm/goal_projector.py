@@ -108,8 +108,11 @@ class GoalProjector:
         *,
         camera_height_m: float | None = None,
         elevation_rad: float | None = None,
+        walls_crossed_only: bool = False,
     ) -> GoalObservation | None:
-        """The goal observation for ``mask`` (None when the mask is empty); see the module docstring."""
+        """The goal observation for ``mask`` (None when the mask is empty); see the module docstring.
+        ``walls_crossed_only``: a ray is blocked only by an obstacle it passes through and comes out of before
+        the margin, not by one it runs along up to the point (``GoalConfig.wall_check_crossed_only``)."""
         depth = check_depth(depth, intr)
         mask = np.asarray(mask)
         if mask.shape != depth.shape:
@@ -149,7 +152,8 @@ class GoalProjector:
 
         n_blocked = 0
         if gcfg.wall_check and obstacle is not None:
-            blocked = self._blocked_by_wall(np.asarray(obstacle, dtype=bool), x, y, points, rows, cols)
+            blocked = self._blocked_by_wall(np.asarray(obstacle, dtype=bool), x, y, points, rows, cols,
+                                            crossed_only=walls_crossed_only)
             n_blocked = int(blocked.sum())
             if n_blocked > _BLOCKED_FRACTION_REJECT * blocked.size:
                 return GoalObservation(
@@ -185,7 +189,8 @@ class GoalProjector:
         return core if int(core.sum()) >= max(self.cfg.goal.mask_core_min_pixels, n_mask // 4) else mask
 
     def _blocked_by_wall(
-        self, obstacle: np.ndarray, x: float, y: float, points: np.ndarray, rows: np.ndarray, cols: np.ndarray
+        self, obstacle: np.ndarray, x: float, y: float, points: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+        crossed_only: bool = False,
     ) -> np.ndarray:
         n = self.frame.size_cells
         res = self.frame.resolution_m
@@ -213,7 +218,17 @@ class GoalProjector:
         hit = obstacle[sr_c, sc_c] & inside
         in_own = (sr_c >= r0) & (sr_c < r1) & (sc_c >= c0) & (sc_c < c1)
         in_own &= own[np.clip(sr_c - r0, 0, r1 - r0 - 1), np.clip(sc_c - c0, 0, c1 - c0 - 1)]
-        blocked_sub = (hit & ~in_own).any(axis=1)
+        hit &= ~in_own
+        if crossed_only:
+            # a ray grazing the wall a mirror or picture hangs on runs through the wall's cells (quantisation,
+            # depth noise) up to the point and never comes out: only an obstacle the ray leaves again, the
+            # margin before the point, stands between the camera and the point
+            inside_all = self.frame.in_bounds(sr, sc) & (steps[None, :] < length[:, None])
+            hit_all = obstacle[sr_c, sc_c] & inside_all & ~in_own
+            exits = hit_all[:, :-1] & ~hit_all[:, 1:] & along[:, :-1]
+            blocked_sub = exits.any(axis=1)
+        else:
+            blocked_sub = hit.any(axis=1)
 
         # points between subsampled ones take the verdict of the nearest checked ray
         nearest = np.clip(np.searchsorted(idx, np.arange(points.shape[0])), 0, idx.size - 1)

@@ -252,7 +252,8 @@ class NavigationAgent:
         if best is not None:
             goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics,
                                               self._goal_sight_blockers(obstacle),
-                                              camera_height_m=obs.camera_height_m)
+                                              camera_height_m=obs.camera_height_m,
+                                              walls_crossed_only=self.cfg.goal.wall_check_crossed_only)
         if best is not None:
             self.state.goal_detections += 1
             if goal_obs is None or not goal_obs.accepted:
