@@ -80,6 +80,7 @@ DEFAULT_DIFFICULTY: dict[str, float] = {
 
 
 _BIAS_CACHE_MAX = 100_000
+_BIAS_ROW_LISTS_MAX = 64  # distinct prompt lists whose bias rows are kept
 
 
 class SimDetectorParams(BaseModel):
@@ -163,6 +164,8 @@ class SimDetector:
         # per prompt: its hash (seeds its noise streams) and its embedding in float64; pure functions of the
         # prompt, kept because a policy asks for the same ~65 prompts every frame
         self._prompt_cache: dict[str, tuple[int, np.ndarray]] = {}
+        # per prompt list, per (instance, category): the row of biases (see _bias_matrix)
+        self._bias_rows: dict[tuple[str, ...], dict[tuple[int, str], np.ndarray]] = {}
 
     @property
     def encoder(self):
@@ -239,6 +242,24 @@ class SimDetector:
             self._bias_cache[key] = float(rng.normal(0.0, self.params.instance_bias_std))
         return self._bias_cache[key]
 
+    def _bias_matrix(self, visible: list[_Visible], prompts: list[str]) -> np.ndarray:
+        """``(prompts, instances)`` persistent biases: one cached row per instance for this prompt list (a
+        policy sends the same list every frame), each entry exactly ``_bias`` of its pair."""
+        key = tuple(prompts)
+        rows = self._bias_rows.get(key)
+        if rows is None:
+            if len(self._bias_rows) >= _BIAS_ROW_LISTS_MAX:
+                self._bias_rows.clear()
+            rows = self._bias_rows[key] = {}
+        out = np.empty((len(prompts), len(visible)))
+        for j, v in enumerate(visible):
+            row = rows.get((v.instance_id, v.info.category))
+            if row is None:
+                row = np.array([self._bias(v.instance_id, v.info.category, prompt) for prompt in prompts])
+                rows[(v.instance_id, v.info.category)] = row
+            out[:, j] = row
+        return out
+
     def _visibility(self, v: _Visible, frame_pixels: int) -> float:
         p = self.params
         fraction = v.pixels / frame_pixels
@@ -305,29 +326,37 @@ class SimDetector:
                               for v in visible])
 
         texts = self._instance_texts(visible)
-        detections: list[Detection] = []
-        for prompt in prompts:
-            prompt_hash = self._prompt(prompt)[0]
+        hashes = [self._prompt(prompt)[0] for prompt in prompts]
+        # every prompt keeps its own random stream, seeded by (frame, prompt) alone and drawn in full, so a
+        # prompt's outcome depends neither on the other prompts of the request nor on the other instances;
+        # only the arithmetic after the draws runs over all prompts at once
+        num_prompts, num_visible = len(prompts), len(visible)
+        noise = np.empty((num_prompts, num_visible))
+        missed = np.empty((num_prompts, num_visible), bool)
+        spurious = np.empty((num_prompts, 3))  # draw, pick, score
+        sims = np.empty((num_prompts, num_visible))
+        for k, (prompt, prompt_hash) in enumerate(zip(prompts, hashes, strict=True)):
             rng = np.random.default_rng([self.seed, 2, frame_key, prompt_hash])
-            # draw every stream in full so each instance's outcome does not depend on the others'
-            noise = rng.normal(0.0, p.frame_noise_std, size=len(visible))
-            missed = rng.random(len(visible)) < miss_prob
-            spurious_draw, spurious_pick, spurious_score = rng.random(), rng.random(), rng.random()
-            bias = np.array([self._bias(v.instance_id, v.info.category, prompt) for v in visible])
-            sims = self._text_similarity(prompt, texts)
-            confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
-            scores = np.where(missed, 0.0, confidence * visibility)
-            if spurious_draw < p.spurious_rate:
-                # among instances the prompt does not fit, so the draw is the same at any threshold
-                candidates = np.flatnonzero(scores < p.spurious_score_low)
-                if candidates.size:
-                    j = candidates[int(spurious_pick * candidates.size)]
-                    scores[j] = p.spurious_score_low + spurious_score * (p.spurious_score_high - p.spurious_score_low)
-            if not np.any((scores >= threshold) & (scores > 0.0)):
-                continue  # most prompts fit nothing in view: skip seeding their mask stream
-            mask_rng = np.random.default_rng([self.seed, 3, frame_key, prompt_hash])
-            for j in np.argsort(-scores, kind="stable"):
-                score = float(scores[j])
+            noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
+            missed[k] = rng.random(num_visible) < miss_prob
+            spurious[k] = rng.random(3)
+            sims[k] = self._text_similarity(prompt, texts)
+        bias = self._bias_matrix(visible, prompts)
+        confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
+        scores = np.where(missed, 0.0, confidence * visibility)
+        for k in np.flatnonzero(spurious[:, 0] < p.spurious_rate):
+            # among instances the prompt does not fit, so the draw is the same at any threshold
+            candidates = np.flatnonzero(scores[k] < p.spurious_score_low)
+            if candidates.size:
+                j = candidates[int(spurious[k, 1] * candidates.size)]
+                scores[k, j] = p.spurious_score_low + spurious[k, 2] * (p.spurious_score_high - p.spurious_score_low)
+        detections: list[Detection] = []
+        # most prompts fit nothing in view: only the others seed a mask stream
+        for k in np.flatnonzero(((scores >= threshold) & (scores > 0.0)).any(axis=1)):
+            prompt = prompts[k]
+            mask_rng = np.random.default_rng([self.seed, 3, frame_key, hashes[k]])
+            for j in np.argsort(-scores[k], kind="stable"):
+                score = float(scores[k, j])
                 if score < threshold or score <= 0.0:
                     break
                 mask = self._mask(ids, visible[j].instance_id, mask_rng)
