@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 from goalvlm.perception import Detector, GroundTruth, InstanceInfo
-from goalvlm.sim.detector import SimDetector, SimDetectorParams
+from goalvlm.sim.detector import SimDetector, SimDetectorParams, _seed_words
 from goalvlm.text import get_text_encoder
 
 H, W = 120, 160
@@ -153,6 +153,17 @@ def test_deterministic_and_independent_of_other_prompts(encoder):
         low = [(d.prompt, d.score, d.box) for d in detector.detect(None, CATEGORIES, 0.05, gt)]
         high = [(d.prompt, d.score, d.box) for d in detector.detect(None, CATEGORIES, 0.3, gt)]
         assert high == [item for item in low if item[1] >= 0.3]
+
+
+def test_seed_words_seed_the_same_stream_as_the_list_of_ints():
+    # the per-frame streams are seeded from precomputed words: a different split would change every draw
+    for values in ([0, 2, 2**64 - 1, 5], [7, 3, 0, 2**40], [2**70 + 3, 1, 2, 3]):
+        expected = np.random.default_rng(values).random(6)
+        assert np.array_equal(np.random.default_rng(_seed_words(*values)).random(6), expected)
+    assert not np.array_equal(np.random.default_rng(_seed_words(0, 2, 5)).random(6),
+                              np.random.default_rng(_seed_words(0, 2, 6)).random(6))
+    with pytest.raises(ValueError, match=">= 0"):
+        _seed_words(1, -2)
 
 
 def test_parameters_are_named_and_validated(encoder):

@@ -130,6 +130,23 @@ class _Visible:
     median_depth: float | None
 
 
+def _seed_words(*values: int) -> np.ndarray:
+    """The entropy ``np.random.SeedSequence`` makes of a list of non-negative ints (each split into 32-bit
+    words, least significant first), as one uint32 array: seeding from it gives the very same stream, without
+    numpy converting the Python ints again for every prompt of every frame."""
+    words = []
+    for value in values:
+        value = int(value)
+        if value < 0:
+            raise ValueError(f"seed values must be >= 0, got {value}")
+        while True:
+            words.append(value & 0xFFFFFFFF)
+            value >>= 32
+            if value == 0:
+                break
+    return np.array(words, dtype=np.uint32)
+
+
 def _stable_hash(*parts: bytes | str) -> int:
     digest = hashlib.blake2b(digest_size=8)
     for part in parts:
@@ -336,7 +353,7 @@ class SimDetector:
         spurious = np.empty((num_prompts, 3))  # draw, pick, score
         sims = np.empty((num_prompts, num_visible))
         for k, (prompt, prompt_hash) in enumerate(zip(prompts, hashes, strict=True)):
-            rng = np.random.default_rng([self.seed, 2, frame_key, prompt_hash])
+            rng = np.random.default_rng(_seed_words(self.seed, 2, frame_key, prompt_hash))
             noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
             missed[k] = rng.random(num_visible) < miss_prob
             spurious[k] = rng.random(3)
@@ -354,7 +371,7 @@ class SimDetector:
         # most prompts fit nothing in view: only the others seed a mask stream
         for k in np.flatnonzero(((scores >= threshold) & (scores > 0.0)).any(axis=1)):
             prompt = prompts[k]
-            mask_rng = np.random.default_rng([self.seed, 3, frame_key, hashes[k]])
+            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, hashes[k]))
             for j in np.argsort(-scores[k], kind="stable"):
                 score = float(scores[k, j])
                 if score < threshold or score <= 0.0:
