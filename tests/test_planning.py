@@ -9,6 +9,8 @@ from goalvlm.planning import (
     ControlState,
     Planner,
     descend,
+    dilate_mask,
+    disk_kernel,
     geodesic_distance,
     traversable_map,
 )
@@ -457,3 +459,21 @@ def test_windowed_plans_are_never_much_worse_than_full_map_plans():
                 # either no worse than the detour bound, or the full map was consulted and gave the same
                 assert a.distance_m <= max(b.distance_m * 1.0001, windowed.detour_ratio * straight + 10 * RES)
     assert compared > 20
+
+
+def test_dilate_mask_equals_a_whole_map_dilation():
+    import cv2
+
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        shape = (int(rng.integers(1, 40)), int(rng.integers(1, 40)))
+        mask = rng.random(shape) < rng.choice([0.0, 0.01, 0.05, 0.5])
+        if trial % 7 == 0 and mask.size:
+            mask[:] = False
+            mask[0, -1] = True  # a lone cell in a corner: the box is clipped at two edges
+        kernel = disk_kernel(int(rng.integers(0, 6)))
+        expected = cv2.dilate(mask.view(np.uint8), kernel) > 0
+        got = dilate_mask(mask, kernel)
+        assert got.dtype == bool and np.array_equal(got, expected), (trial, shape)
+    with pytest.raises(ValueError, match="bool"):
+        dilate_mask(np.zeros((3, 3), np.uint8), disk_kernel(1))

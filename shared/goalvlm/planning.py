@@ -59,6 +59,24 @@ def disk_kernel(radius_cells: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_cells + 1, 2 * radius_cells + 1))
 
 
+def dilate_mask(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """``cv2.dilate(mask, kernel) > 0`` for a bool mask, computed on the bounding box of its set cells grown by
+    the kernel's reach only: cells farther away cannot change, so the result is identical, and on a map
+    that is mostly empty (a trail, a goal, bump marks) it costs a small fraction of the whole-map pass."""
+    if mask.dtype != bool or mask.ndim != 2:
+        raise ValueError(f"dilate_mask takes a 2-D bool mask, got {mask.dtype} {mask.shape}")
+    cells = np.ascontiguousarray(mask).view(np.uint8)
+    out = np.zeros(mask.shape, bool)
+    x, y, w, h = cv2.boundingRect(cells)
+    if w == 0 or h == 0:
+        return out
+    reach_r, reach_c = kernel.shape[0] // 2, kernel.shape[1] // 2
+    r0, r1 = max(y - reach_r, 0), min(y + h + reach_r, mask.shape[0])
+    c0, c1 = max(x - reach_c, 0), min(x + w + reach_c, mask.shape[1])
+    out[r0:r1, c0:c1] = cv2.dilate(cells[r0:r1, c0:c1], kernel) > 0
+    return out
+
+
 def agent_radius_cells(agent_radius_m: float, resolution_m: float) -> int:
     if resolution_m <= 0:
         raise ValueError(f"resolution must be positive, got {resolution_m}")
@@ -80,8 +98,7 @@ def traversable_map(
     """
     obstacle = _check_grid("obstacle", obstacle)
     blocked = obstacle if collision is None else obstacle | _check_grid("collision", collision, obstacle.shape)
-    dilated = cv2.dilate(blocked.view(np.uint8), disk_kernel(agent_radius_cells(agent_radius_m, resolution_m)))
-    traversable = dilated == 0
+    traversable = ~dilate_mask(blocked, disk_kernel(agent_radius_cells(agent_radius_m, resolution_m)))
     if visited is not None:
         traversable |= _check_grid("visited", visited, obstacle.shape)
     return traversable
@@ -229,7 +246,7 @@ class Planner:
         if not mask.any():
             raise ValueError("goal mask is empty")
         if goal_radius_cells > 0:
-            mask = cv2.dilate(mask.view(np.uint8), disk_kernel(goal_radius_cells)) > 0
+            mask = dilate_mask(mask, disk_kernel(goal_radius_cells))
         return mask
 
     def traversable(
@@ -588,6 +605,7 @@ __all__ = [
     "Planner",
     "agent_radius_cells",
     "descend",
+    "dilate_mask",
     "disk_kernel",
     "geodesic_distance",
     "traversable_map",

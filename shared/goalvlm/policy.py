@@ -45,7 +45,7 @@ from goalvlm.perception import (
     Reasoner,
     ReasonRequest,
 )
-from goalvlm.planning import Controller, Planner, traversable_map
+from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
 from goalvlm.value_map import ValueMap
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
@@ -292,7 +292,7 @@ class NavigationAgent:
         bodies = self._team_bodies
         if bodies is None:
             trail = self.trail if self._team_trail is None else self._team_trail
-            bodies = cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0
+            bodies = dilate_mask(trail, self._body_kernel)
         return tall & ~bodies
 
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
@@ -796,9 +796,9 @@ class NavigationAgent:
         """Where agents' centres have been, grown by 2 cells so an agent is never boxed in by the inflation
         of its own collision marks (those start ~4 cells ahead, so they still block the way forward)."""
         trail = self.trail if self._team_trail is None else self._team_trail
-        grown = cv2.dilate(trail.view(np.uint8), _TRAIL_KERNEL) > 0
+        grown = dilate_mask(trail, _TRAIL_KERNEL)
         # a bump is newer evidence than having stood nearby: never force cells next to a collision mark free
-        near_bump = cv2.dilate(self.controller.collision.view(np.uint8), _BUMP_KERNEL) > 0
+        near_bump = dilate_mask(self.controller.collision, _BUMP_KERNEL)
         return (grown & ~near_bump) | trail
 
     def team_exhausted(self) -> bool:
@@ -858,7 +858,7 @@ class Team:
             # agents see each other and map each other's bodies as obstacles; nothing static can stand within
             # an agent radius of where an agent's centre has been, so those cells are cleared (here, and in
             # each agent's goal wall check of the next step)
-            bodies = cv2.dilate(trail.view(np.uint8), self._body_kernel) > 0
+            bodies = dilate_mask(trail, self._body_kernel)
             self.fused = self.fused.copy()
             self.fused[OBSTACLE][bodies] = 0.0
         for a in self.agents:
