@@ -64,7 +64,9 @@ def test_goalvlm_run_completes_prints_metrics_and_leaves_no_process(tmp_path):
 
 def test_ctrl_c_shuts_every_service_down(tmp_path):
     mission = f"cliint{free_port()}"
-    proc = _launch(tmp_path, mission)
+    # long enough that the episode is still running when Ctrl-C comes: with the 8-step budget a fast run
+    # finished between the first subtask line and the signal and exited 0 (the last option given wins)
+    proc = _launch(tmp_path, mission, "--step-budget", "300", "--max-subtasks", "3")
     deadline = time.monotonic() + 150
     lines = []
     while time.monotonic() < deadline:  # wait until the episode is under way
