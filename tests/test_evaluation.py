@@ -7,6 +7,7 @@ import json
 
 import pytest
 from goalvlm.evaluation.cli import main as eval_main
+from goalvlm.evaluation.cli import run_revision
 from goalvlm.evaluation.report import compare_table
 
 
@@ -48,8 +49,18 @@ def test_eval_resumes_and_refuses_another_configuration(run_dir):
     assert eval_main(more) == 0
     assert first.stat().st_mtime_ns == before  # the finished episode was not run again
     assert len(list((out / "episodes").glob("*.json"))) == 2
+    episodes = [json.loads(f.read_text()) for f in (out / "episodes").glob("*.json")]
+    assert len({e["git_revision"] for e in episodes}) == 1  # one checkout ran both invocations
+    assert json.loads((out / "results.json").read_text())["git_revision"] == episodes[0]["git_revision"]
     other = list(args) + ["--no-memory"]
     assert eval_main(other) == 2  # a different configuration cannot be mixed into the same run folder
+
+
+def test_a_run_resumed_across_commits_names_every_revision_it_ran():
+    assert run_revision([{"git_revision": "abc"}, {"git_revision": "abc"}]) == "abc"
+    mixed = run_revision([{"git_revision": "abc"}, {"git_revision": "def"}, {"git_revision": "abc"}, {}])
+    assert mixed == "mixed: abc (2 episodes), def (1 episodes), unknown (1 episodes)"
+    assert run_revision([]) == "unknown"
 
 
 def test_compare_prints_one_row_per_run_and_rejects_missing(run_dir, tmp_path):

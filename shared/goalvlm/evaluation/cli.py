@@ -86,13 +86,26 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # OpenCV's own pool would put 2 threads per worker on each core
 
 
-def _run_one(job: tuple[int, dict[str, Any], str, bool]) -> dict[str, Any]:
-    index, options, out, draw = job
+def _run_one(job: tuple[int, dict[str, Any], str, bool, str]) -> dict[str, Any]:
+    index, options, out, draw, revision = job
     from goalvlm.evaluation.runner import run_episode_job
 
     record = run_episode_job(index, options, draw_trajectory=draw, out=out)
+    record["git_revision"] = revision
     RunStore(out).write_episode(record["episode_id"], record)
     return record
+
+
+def run_revision(records: list[dict[str, Any]]) -> str:
+    """The revision the episodes ran: workers import the code when a run starts, so each episode carries the
+    revision of its invocation; a run resumed across commits says so instead of naming the last one."""
+    counts: dict[str, int] = {}
+    for r in records:
+        rev = r.get("git_revision", "unknown")
+        counts[rev] = counts.get(rev, 0) + 1
+    if len(counts) <= 1:
+        return next(iter(counts), "unknown")
+    return "mixed: " + ", ".join(f"{rev} ({n} episodes)" for rev, n in sorted(counts.items(), key=lambda t: -t[1]))
 
 
 def evaluate(args: argparse.Namespace) -> int:
@@ -104,7 +117,8 @@ def evaluate(args: argparse.Namespace) -> int:
     indices = list(range(args.first, args.first + args.episodes))
     todo = [i for i in indices if not store.is_done(episode_id_for(options, i))]
     done_before = len(indices) - len(todo)
-    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures) for i in todo]
+    revision = git_revision()  # read now: a commit made while the run goes is not what its workers run
+    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision) for i in todo]
 
     from rich.progress import (
         BarColumn,
@@ -155,7 +169,7 @@ def evaluate(args: argparse.Namespace) -> int:
                     pool.join()
     from goalvlm.evaluation.report import write_reports
 
-    summary = write_reports(store, options, args=vars(args), revision=git_revision(),
+    summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
                             wall_s=time.time() - t0, indices=indices)
     m = summary["metrics"]
     print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {m['DTG']:.2f} m  "
