@@ -36,7 +36,10 @@ def _launch(tmp_path: Path, mission: str, *extra: str) -> subprocess.Popen:
            "--max-subtasks", "1", "--step-budget", "8", "--no-memory", "--mission", mission,
            "--out", str(tmp_path / "run"), "--timeout", "150", *extra]
     env = {k: v for k, v in os.environ.items() if not k.startswith("GOALVLM_")}
-    return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # SIGINT back to its default in the child: a test run started in the background (`make test &`, nohup)
+    # inherits SIGINT ignored, Python then never raises KeyboardInterrupt, and Ctrl-C could not be tested
+    return subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_gone(mission: str, timeout_s: float = 15.0) -> list[int]:
@@ -64,8 +67,7 @@ def test_goalvlm_run_completes_prints_metrics_and_leaves_no_process(tmp_path):
 
 def test_ctrl_c_shuts_every_service_down(tmp_path):
     mission = f"cliint{free_port()}"
-    # long enough that the episode is still running when Ctrl-C comes: with the 8-step budget a fast run
-    # finished between the first subtask line and the signal and exited 0 (the last option given wins)
+    # long enough that the episode is surely still running when Ctrl-C comes (the last option given wins)
     proc = _launch(tmp_path, mission, "--step-budget", "300", "--max-subtasks", "3")
     deadline = time.monotonic() + 150
     lines = []
