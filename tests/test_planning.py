@@ -1,5 +1,6 @@
 import math
 
+import cv2
 import numpy as np
 import pytest
 from goalvlm.actions import Action
@@ -462,8 +463,6 @@ def test_windowed_plans_are_never_much_worse_than_full_map_plans():
 
 
 def test_dilate_mask_equals_a_whole_map_dilation():
-    import cv2
-
     rng = np.random.default_rng(3)
     for trial in range(60):
         shape = (int(rng.integers(1, 40)), int(rng.integers(1, 40)))

@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -99,13 +100,10 @@ def _run_one(job: tuple[int, dict[str, Any], str, bool, str]) -> dict[str, Any]:
 def run_revision(records: list[dict[str, Any]]) -> str:
     """The revision the episodes ran: workers import the code when a run starts, so each episode carries the
     revision of its invocation; a run resumed across commits says so instead of naming the last one."""
-    counts: dict[str, int] = {}
-    for r in records:
-        rev = r.get("git_revision", "unknown")
-        counts[rev] = counts.get(rev, 0) + 1
+    counts = Counter(r.get("git_revision", "unknown") for r in records).most_common()
     if len(counts) <= 1:
-        return next(iter(counts), "unknown")
-    return "mixed: " + ", ".join(f"{rev} ({n} episodes)" for rev, n in sorted(counts.items(), key=lambda t: -t[1]))
+        return counts[0][0] if counts else "unknown"
+    return "mixed: " + ", ".join(f"{rev} ({n} episodes)" for rev, n in counts)
 
 
 def evaluate(args: argparse.Namespace) -> int:
