@@ -41,6 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from goalvlm.perception import Detection, GroundTruth, InstanceInfo
+from goalvlm.sim.seeding import StreamSeeder
 
 # Difficulty of a category for a text-prompted detector, in (0, 1]: the confidence is multiplied by it and
 # the miss rate grows with (1 - difficulty). Reflective, transparent, thin and flat-on-a-wall things are
@@ -352,8 +353,10 @@ class SimDetector:
         missed = np.empty((num_prompts, num_visible), bool)
         spurious = np.empty((num_prompts, 3))  # draw, pick, score
         sims = np.empty((num_prompts, num_visible))
-        for k, (prompt, prompt_hash) in enumerate(zip(prompts, hashes, strict=True)):
-            rng = np.random.default_rng(_seed_words(self.seed, 2, frame_key, prompt_hash))
+        # the streams of np.random.default_rng(words), seeded all at once (goalvlm.sim.seeding); a seeder per
+        # call, so concurrent requests of a server never share a generator
+        streams = StreamSeeder().streams([_seed_words(self.seed, 2, frame_key, h) for h in hashes])
+        for k, (prompt, rng) in enumerate(zip(prompts, streams, strict=True)):
             noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
             missed[k] = rng.random(num_visible) < miss_prob
             spurious[k] = rng.random(3)
