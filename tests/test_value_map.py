@@ -119,6 +119,25 @@ def test_obstacle_map_occludes_when_depth_sees_through(cfg, intr, frame):
     assert blocked[side[0] - r0, side[1] - c0] > 0  # beside the shadow the view goes on
 
 
+def test_one_frames_view_rays_serve_cones_against_different_obstacle_maps(cfg, intr, frame):
+    # perceive() computes the rays once and asks for two cones (obstacle map, tall obstacles): each must be
+    # exactly the cone computed from the depth image alone
+    vmap = ValueMap(cfg, frame)
+    pose = (0.3, -0.2, 0.4)
+    depth = np.random.default_rng(3).uniform(0.5, 7.0, (intr.height, intr.width)).astype(np.float32)
+    depth[:5] = np.nan
+    obstacles = [None, np.zeros(frame.shape, bool), np.zeros(frame.shape, bool)]
+    pr, pc = frame.world_to_cell(1.8, 0.6)
+    obstacles[2][pr - 3 : pr + 3, pc - 3 : pc + 3] = True
+    rays = vmap.view_rays(depth, pose, intr)
+    for obstacle in obstacles:
+        window, direct = vmap.visible_cone(depth, pose, intr, obstacle)
+        shared_window, shared = vmap.visible_cone(None, pose, intr, obstacle, rays=rays)
+        assert shared_window == window and np.array_equal(shared, direct)
+    assert not np.array_equal(vmap.visible_cone(None, pose, intr, obstacles[2], rays=rays)[1],
+                              vmap.visible_cone(None, pose, intr, obstacles[1], rays=rays)[1])
+
+
 def test_ucb_prefers_unexplored_at_equal_mean(cfg, intr, frame):
     vmap = ValueMap(cfg, frame)
     pose = (0.0, 0.0, 0.0)

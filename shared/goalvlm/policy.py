@@ -46,7 +46,7 @@ from goalvlm.perception import (
     ReasonRequest,
 )
 from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
-from goalvlm.value_map import ValueMap
+from goalvlm.value_map import ValueMap, ViewRays
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
 _TRAIL_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -242,7 +242,9 @@ class NavigationAgent:
         self.map.mark_visited(obs.pose)
         r, c = self._agent_cell()
         self.trail[r, c] = True
-        self._mark_seen_free_space(obs)
+        # the frame's view rays serve both cones of this step: seen free space, and the value-map update
+        rays = self.value_map.view_rays(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
+        self._mark_seen_free_space(obs, rays)
         detections = self._detect(obs)
         goal_dets, head_missed = self._verified([d for d in detections if d.prompt == self.state.goal_text],
                                                 detections)
@@ -280,8 +282,7 @@ class NavigationAgent:
         self._visible_labels = sorted({d.prompt for d in detections
                                        if d.prompt not in (self.state.goal_text, self._goal_head)})
         confidence = self._step_confidence(best)
-        self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle,
-                              camera_height_m=obs.camera_height_m)
+        self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle, rays=rays)
 
     def _goal_sight_blockers(self, tall: np.ndarray) -> np.ndarray:
         """The tall cells that may hide the goal from the agent: none within an agent radius of where an agent
@@ -304,14 +305,14 @@ class NavigationAgent:
         height = h + depth * (np.float32(math.sin(e)) - v * np.float32(math.cos(e)))
         return np.where(height >= self.cfg.policy.tall_obstacle_min_m, 0, -1).astype(np.int64)
 
-    def _mark_seen_free_space(self, obs: AgentObservation) -> None:
+    def _mark_seen_free_space(self, obs: AgentObservation, rays: ViewRays) -> None:
         """Cells between the camera and the first return of every column were looked through: explored.
 
         With the camera at 1.31 m and a 68 deg vertical field of view the floor is first seen ~1.9 m ahead,
         so points alone leave a blind ring around the agent that would stay a frontier forever.
         """
-        (r0, r1, c0, c1), weights = self.value_map.visible_cone(
-            obs.depth, obs.pose, obs.intrinsics, self.map.obstacle_mask(), camera_height_m=obs.camera_height_m)
+        (r0, r1, c0, c1), weights = self.value_map.visible_cone(None, obs.pose, obs.intrinsics,
+                                                                self.map.obstacle_mask(), rays=rays)
         if r0 == r1:
             return
         seen = weights > 0

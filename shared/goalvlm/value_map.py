@@ -25,6 +25,7 @@ Exploration bonus: ``UCB = mu + beta * sigma`` with ``beta = 1.7``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -55,27 +56,25 @@ class ValueMap:
         self.mean.fill(self.cfg.value_map.prior_mean)
         self.variance.fill(self.cfg.value_map.prior_variance)
 
-    def visible_cone(
+    def view_rays(
         self,
         depth: np.ndarray,
         pose: tuple[float, float, float],
         intr: CameraIntrinsics,
-        obstacle: np.ndarray | None = None,
         *,
         camera_height_m: float | None = None,
         elevation_rad: float | None = None,
-    ) -> tuple[Window, np.ndarray]:
-        """The window ``(r0, r1, c0, c1)`` around the agent and the cone weights ``m`` (float32) inside it."""
+    ) -> ViewRays:
+        """The obstacle-free part of ``visible_cone``: each column's bearing and depth reach, and the cells its
+        ray passes. A step asks for two cones of the same frame (seen free space against the obstacle map, the
+        value update against tall obstacles): compute this once and hand it to both."""
         depth = check_depth(depth, intr)
         x, y, theta = check_pose(pose)
-        cam, res = self.cfg.camera, self.frame.resolution_m
+        cam = self.cfg.camera
         height, elevation = camera_mount(cam, camera_height_m, elevation_rad)
-        if obstacle is not None and np.shape(obstacle) != self.frame.shape:
-            raise ValueError(f"obstacle map must be {self.frame.shape}, got {np.shape(obstacle)}")
         window = agent_window(self.frame, x, y, self.radius_cells)
-        r0, r1, c0, c1 = window
-        if r0 == r1:
-            return window, np.zeros((0, 0), dtype=np.float32)
+        if window[0] == window[1]:
+            return ViewRays((x, y, theta), intr, window, np.zeros(0), np.zeros(0), None)
         vision = self.cfg.mapping.vision_range_m
 
         body = camera_to_body(backproject(np.nan_to_num(depth, nan=0.0, posinf=0.0), intr), height, elevation)
@@ -89,8 +88,35 @@ class ValueMap:
         # bearing of each column's ray through the principal row, in the world
         u = np.arange(intr.width, dtype=np.float64)
         bearings = theta + np.arctan2(-(u - intr.cx) / intr.fx, math.cos(elevation))
+        return ViewRays((x, y, theta), intr, window, reach, bearings, self._ray_samples(x, y, bearings, reach))
+
+    def visible_cone(
+        self,
+        depth: np.ndarray | None,
+        pose: tuple[float, float, float],
+        intr: CameraIntrinsics,
+        obstacle: np.ndarray | None = None,
+        *,
+        camera_height_m: float | None = None,
+        elevation_rad: float | None = None,
+        rays: ViewRays | None = None,
+    ) -> tuple[Window, np.ndarray]:
+        """The window ``(r0, r1, c0, c1)`` around the agent and the cone weights ``m`` (float32) inside it.
+        ``rays`` (from ``view_rays`` of this frame) replaces ``depth``, ``pose`` and the camera mount."""
+        if rays is None:
+            rays = self.view_rays(depth, pose, intr, camera_height_m=camera_height_m, elevation_rad=elevation_rad)
+        x, y, theta = rays.pose
+        intr = rays.intrinsics
+        res = self.frame.resolution_m
+        if obstacle is not None and np.shape(obstacle) != self.frame.shape:
+            raise ValueError(f"obstacle map must be {self.frame.shape}, got {np.shape(obstacle)}")
+        window = rays.window
+        r0, r1, c0, c1 = window
+        if r0 == r1:
+            return window, np.zeros((0, 0), dtype=np.float32)
+        reach, bearings = rays.reach, rays.bearings
         if obstacle is not None:
-            reach = np.minimum(reach, self._first_obstacle(np.asarray(obstacle, dtype=bool), x, y, bearings, reach))
+            reach = np.minimum(reach, self._first_obstacle(np.asarray(obstacle, dtype=bool), rays.samples))
 
         ends_x = x + reach * np.cos(bearings)
         ends_y = y + reach * np.sin(bearings)
@@ -126,13 +152,14 @@ class ValueMap:
         *,
         camera_height_m: float | None = None,
         elevation_rad: float | None = None,
+        rays: ViewRays | None = None,
     ) -> None:
         """Fuse the step's confidence ``c_t`` into the cells of the visible cone (see the module docstring)."""
         c = float(confidence)
         if not (math.isfinite(c) and 0.0 <= c <= 1.0):
             raise ValueError(f"confidence must be in [0, 1], got {confidence!r}")
         (r0, r1, c0, c1), weights = self.visible_cone(
-            depth, pose, intr, obstacle, camera_height_m=camera_height_m, elevation_rad=elevation_rad
+            depth, pose, intr, obstacle, camera_height_m=camera_height_m, elevation_rad=elevation_rad, rays=rays
         )
         if r0 == r1:
             return
@@ -180,10 +207,7 @@ class ValueMap:
         return (raw - lo) / (hi - lo)
 
     # ------------------------------------------------------------------ internals
-    def _first_obstacle(
-        self, obstacle: np.ndarray, x: float, y: float, bearings: np.ndarray, reach: np.ndarray
-    ) -> np.ndarray:
-        """Distance along each bearing to the far edge of the first obstacle cell (or ``inf`` when none)."""
+    def _ray_samples(self, x: float, y: float, bearings: np.ndarray, reach: np.ndarray) -> _RaySamples:
         res = self.frame.resolution_m
         step = res / 2.0
         dist = np.arange(res, max(float(reach.max()), res) + step, step)
@@ -192,7 +216,33 @@ class ValueMap:
         rows, cols = self.frame.world_to_cell(xs, ys)
         inside = self.frame.in_bounds(rows, cols)
         n = self.frame.size_cells
-        hit = obstacle[np.clip(rows, 0, n - 1), np.clip(cols, 0, n - 1)] & inside
+        return _RaySamples(dist, np.clip(rows, 0, n - 1), np.clip(cols, 0, n - 1), inside)
+
+    def _first_obstacle(self, obstacle: np.ndarray, samples: _RaySamples) -> np.ndarray:
+        """Distance along each bearing to the far edge of the first obstacle cell (or ``inf`` when none)."""
+        hit = obstacle[samples.rows, samples.cols] & samples.inside
         first = np.where(hit.any(axis=1), hit.argmax(axis=1), -1)
         # include the obstacle cell itself (the surface is seen), stop right behind it
-        return np.where(first >= 0, dist[np.maximum(first, 0)] + res / 2.0, np.inf)
+        return np.where(first >= 0, samples.dist[np.maximum(first, 0)] + self.frame.resolution_m / 2.0, np.inf)
+
+
+@dataclass(frozen=True)
+class _RaySamples:
+    """Half-cell samples along every column's bearing: distances and (clipped) cells, and which are on the map."""
+
+    dist: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    inside: np.ndarray
+
+
+@dataclass(frozen=True)
+class ViewRays:
+    """One frame's view rays in the map (``ValueMap.view_rays``); valid for that frame and pose only."""
+
+    pose: tuple[float, float, float]
+    intrinsics: CameraIntrinsics
+    window: Window
+    reach: np.ndarray  # per image column: how far its valid depth saw (m), before any obstacle map
+    bearings: np.ndarray  # per image column: world bearing (rad)
+    samples: _RaySamples | None
