@@ -528,7 +528,10 @@ class NavigationAgent:
         dw = self.cfg.policy.distance_weight
         if dw > 0:
             d = np.array([f.distance_m for f in frontiers])
-            utilities = (1.0 - dw) * utilities + dw * (1.0 - d / (d.max() + 1e-6))
+            scale = self.cfg.policy.distance_scale_m
+            # by the farthest candidate, a detour's price depends on what else is on offer; by a fixed scale,
+            # it is the same every time (and near candidates differ little, so the semantics choose among them)
+            utilities = (1.0 - dw) * utilities + dw * (1.0 - d / (scale if scale else d.max() + 1e-6))
         return Proposal(self.agent_id, frontiers, np.asarray(utilities, dtype=np.float64), backend)
 
     def _frontier_scores(self, frontiers: list[Frontier]) -> tuple[np.ndarray | None, str]:
