@@ -56,6 +56,20 @@ def test_eval_resumes_and_refuses_another_configuration(run_dir):
     assert eval_main(other) == 2  # a different configuration cannot be mixed into the same run folder
 
 
+def test_environment_overrides_are_part_of_the_configuration(run_dir, monkeypatch):
+    from goalvlm.evaluation.cli import build_parser, run_options
+    from goalvlm.evaluation.report import method_label
+
+    out, args = run_dir
+    monkeypatch.setenv("GOALVLM_POLICY__DISTANCE_SCALE_M", "5")
+    options = run_options(build_parser().parse_args(args))
+    assert options["env"] == {"GOALVLM_POLICY__DISTANCE_SCALE_M": "5"}
+    assert method_label(options) == "goalvlm N=1 (POLICY__DISTANCE_SCALE_M=5)"
+    assert eval_main(args) == 2  # the folder holds a run without the override: not resumed with it
+    monkeypatch.delenv("GOALVLM_POLICY__DISTANCE_SCALE_M")
+    assert "env" not in run_options(build_parser().parse_args(args))
+
+
 def test_a_run_resumed_across_commits_names_every_revision_it_ran():
     assert run_revision([{"git_revision": "abc"}, {"git_revision": "abc"}]) == "abc"
     mixed = run_revision([{"git_revision": "abc"}, {"git_revision": "def"}, {"git_revision": "abc"}, {}])

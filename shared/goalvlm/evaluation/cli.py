@@ -56,8 +56,12 @@ def git_revision() -> str:
 
 
 def run_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Everything that changes the results; stored in the run folder and checked on resume."""
-    return {
+    """Everything that changes the results; stored in the run folder and checked on resume.
+
+    ``GOALVLM_*`` environment settings override the configuration in every worker, so they are part of it:
+    recorded (only when there are any: a folder of a run without them resumes as before) and checked."""
+    env = {k: v for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
+    return ({"env": env} if env else {}) | {
         "split": args.split,
         "seed": args.seed,
         "agents": args.agents,
