@@ -159,12 +159,12 @@ class PolicyConfig(_Section):
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
     distance_weight: float = 0.6  # train-8: 0.3 -> SR 0.689 / SPL 0.240, 0.6 -> 0.756 / 0.320, 0.8 -> 0.778 / 0.236
-    # the distance term's unit: None divides by the farthest candidate's distance, a number (m) by itself.
-    # By the farthest candidate a detour's price depends on what else is on offer (a 5 m detour costs half as
-    # much when a 10 m candidate exists); 5 m prices it the same every time. Train 0-15 / 16-31 against None:
-    # SPL 0.328 -> 0.367 / 0.330 -> 0.328 (SR 0.784 -> 0.784 / 0.773 -> 0.753); paired first differing
-    # subtasks: 15, successes +2 / -2, SPL sum +0.33; 16, +3 / -3, +0.43
-    distance_scale_m: float | None = Field(5.0, gt=0)
+    # the distance term's unit: None divides by the farthest candidate's distance, a number (m) by itself
+    # (a detour then costs the same whatever else is on offer). 5 m against None -- train 0-15 / 16-31: SPL
+    # 0.328 -> 0.367 / 0.330 -> 0.328, SR 0.784 -> 0.784 / 0.773 -> 0.753, paired first differing subtasks
+    # +2/-2 successes, SPL sum +0.33 / +3/-3, +0.43; val 50 (reported, not tuned on): SR 0.766 -> 0.749,
+    # SPL 0.301 -> 0.301. Not the default: no gain that holds, and every ablation was measured with None.
+    distance_scale_m: float | None = Field(None, gt=0)
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it
