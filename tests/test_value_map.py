@@ -192,3 +192,21 @@ def test_bad_input_and_no_information(cfg, intr, frame):
     vmap.update(1.0, depth, (0.0, 0.0, 0.0), intr)
     vmap.reset()
     assert np.all(vmap.mean == 0.5) and np.all(vmap.variance == 0.5)
+
+
+def test_prior_normalisation_keeps_small_spreads_small(cfg, intr, frame):
+    # min-max stretches a 0.01 spread to 0..1; divided by the prior UCB it stays a 0.01-sized difference
+    vmap = ValueMap(cfg, frame)
+    pose = (0.0, 0.0, 0.0)
+    depth = np.full((intr.height, intr.width), 3.0, np.float32)
+    vmap.update(0.52, depth, pose, intr)
+    seen, unseen = frame.world_to_cell(1.5, 0.0), frame.world_to_cell(-3.0, 0.0)
+    cells = np.array([seen, unseen])
+    assert vmap.score_points(cells).tolist() == [0.0, 1.0]
+    prior = ValueMap(cfg.model_copy(update={"value_map": cfg.value_map.model_copy(
+        update={"score_normalisation": "prior"})}), frame)
+    prior.mean[:], prior.variance[:] = vmap.mean, vmap.variance
+    scores = prior.score_points(cells)
+    prior_ucb = cfg.value_map.prior_mean + cfg.value_map.ucb_beta * math.sqrt(cfg.value_map.prior_variance)
+    assert scores[1] == pytest.approx(1.0) and 0.0 < scores[0] < 1.0
+    assert scores[0] == pytest.approx(prior.raw_scores(cells)[0] / prior_ucb)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
@@ -89,6 +89,9 @@ class ValueMapConfig(_Section):
     ucb_beta: float = 1.7
     score_radius_m: float = 0.5  # UCB is scored as the median within this radius of a point
     cone_falloff_power: float = 2.0  # confidence weight falls off as cos(angle from the optical axis)^p
+    # how candidates' UCB scores are put on [0, 1]: "minmax" over the candidates (any spread, however small,
+    # becomes 0..1) or "prior" (divided by the prior's UCB mu0 + beta sigma0, so small spreads stay small)
+    score_normalisation: Literal["minmax", "prior"] = "minmax"
 
 
 class FrontierConfig(_Section):

@@ -196,11 +196,16 @@ class ValueMap:
         return np.nanmedian(values, axis=1).astype(np.float64)
 
     def score_points(self, cells: list[tuple[int, int]] | np.ndarray) -> np.ndarray:
-        """Median UCB around each candidate, min-max normalised over the candidates to ``[0, 1]``.
-        Equal raw scores (including a single candidate) give 1 for every candidate: no preference."""
+        """Median UCB around each candidate on ``[0, 1]``: min-max over the candidates (equal raw scores,
+        including a single candidate, give 1 for every candidate: no preference), or divided by the prior's
+        UCB (``ValueMapConfig.score_normalisation``)."""
         raw = self.raw_scores(cells)
         if raw.size == 0:
             return raw
+        vcfg = self.cfg.value_map
+        if vcfg.score_normalisation == "prior":
+            prior_ucb = vcfg.prior_mean + vcfg.ucb_beta * math.sqrt(vcfg.prior_variance)
+            return np.clip(raw / prior_ucb, 0.0, 1.0)
         lo, hi = float(raw.min()), float(raw.max())
         if hi - lo <= 1e-9:
             return np.ones_like(raw)
