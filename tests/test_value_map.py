@@ -132,10 +132,9 @@ def test_one_frames_view_rays_serve_cones_against_different_obstacle_maps(cfg, i
     rays = vmap.view_rays(depth, pose, intr)
     for obstacle in obstacles:
         window, direct = vmap.visible_cone(depth, pose, intr, obstacle)
-        shared_window, shared = vmap.visible_cone(None, pose, intr, obstacle, rays=rays)
+        shared_window, shared = vmap.cone(rays, obstacle)
         assert shared_window == window and np.array_equal(shared, direct)
-    assert not np.array_equal(vmap.visible_cone(None, pose, intr, obstacles[2], rays=rays)[1],
-                              vmap.visible_cone(None, pose, intr, obstacles[1], rays=rays)[1])
+    assert not np.array_equal(vmap.cone(rays, obstacles[2])[1], vmap.cone(rays, obstacles[1])[1])
 
 
 def test_ucb_prefers_unexplored_at_equal_mean(cfg, intr, frame):

@@ -282,7 +282,7 @@ class NavigationAgent:
         self._visible_labels = sorted({d.prompt for d in detections
                                        if d.prompt not in (self.state.goal_text, self._goal_head)})
         confidence = self._step_confidence(best)
-        self.value_map.update(confidence, obs.depth, obs.pose, obs.intrinsics, obstacle, rays=rays)
+        self.value_map.fuse(confidence, rays, obstacle)
 
     def _goal_sight_blockers(self, tall: np.ndarray) -> np.ndarray:
         """The tall cells that may hide the goal from the agent: none within an agent radius of where an agent
@@ -311,8 +311,7 @@ class NavigationAgent:
         With the camera at 1.31 m and a 68 deg vertical field of view the floor is first seen ~1.9 m ahead,
         so points alone leave a blind ring around the agent that would stay a frontier forever.
         """
-        (r0, r1, c0, c1), weights = self.value_map.visible_cone(None, obs.pose, obs.intrinsics,
-                                                                self.map.obstacle_mask(), rays=rays)
+        (r0, r1, c0, c1), weights = self.value_map.cone(rays, self.map.obstacle_mask())
         if r0 == r1:
             return
         seen = weights > 0

@@ -92,19 +92,20 @@ class ValueMap:
 
     def visible_cone(
         self,
-        depth: np.ndarray | None,
+        depth: np.ndarray,
         pose: tuple[float, float, float],
         intr: CameraIntrinsics,
         obstacle: np.ndarray | None = None,
         *,
         camera_height_m: float | None = None,
         elevation_rad: float | None = None,
-        rays: ViewRays | None = None,
     ) -> tuple[Window, np.ndarray]:
-        """The window ``(r0, r1, c0, c1)`` around the agent and the cone weights ``m`` (float32) inside it.
-        ``rays`` (from ``view_rays`` of this frame) replaces ``depth``, ``pose`` and the camera mount."""
-        if rays is None:
-            rays = self.view_rays(depth, pose, intr, camera_height_m=camera_height_m, elevation_rad=elevation_rad)
+        """The window ``(r0, r1, c0, c1)`` around the agent and the cone weights ``m`` (float32) inside it."""
+        rays = self.view_rays(depth, pose, intr, camera_height_m=camera_height_m, elevation_rad=elevation_rad)
+        return self.cone(rays, obstacle)
+
+    def cone(self, rays: ViewRays, obstacle: np.ndarray | None = None) -> tuple[Window, np.ndarray]:
+        """``visible_cone`` of the frame ``rays`` were made from (``view_rays``)."""
         x, y, theta = rays.pose
         intr = rays.intrinsics
         res = self.frame.resolution_m
@@ -152,15 +153,16 @@ class ValueMap:
         *,
         camera_height_m: float | None = None,
         elevation_rad: float | None = None,
-        rays: ViewRays | None = None,
     ) -> None:
         """Fuse the step's confidence ``c_t`` into the cells of the visible cone (see the module docstring)."""
-        c = float(confidence)
-        if not (math.isfinite(c) and 0.0 <= c <= 1.0):
-            raise ValueError(f"confidence must be in [0, 1], got {confidence!r}")
-        (r0, r1, c0, c1), weights = self.visible_cone(
-            depth, pose, intr, obstacle, camera_height_m=camera_height_m, elevation_rad=elevation_rad, rays=rays
-        )
+        _check_confidence(confidence)
+        rays = self.view_rays(depth, pose, intr, camera_height_m=camera_height_m, elevation_rad=elevation_rad)
+        self.fuse(confidence, rays, obstacle)
+
+    def fuse(self, confidence: float, rays: ViewRays, obstacle: np.ndarray | None = None) -> None:
+        """``update`` for the frame ``rays`` were made from (``view_rays``)."""
+        c = _check_confidence(confidence)
+        (r0, r1, c0, c1), weights = self.cone(rays, obstacle)
         if r0 == r1:
             return
         seen = weights > 1e-6
@@ -229,6 +231,13 @@ class ValueMap:
         first = np.where(hit.any(axis=1), hit.argmax(axis=1), -1)
         # include the obstacle cell itself (the surface is seen), stop right behind it
         return np.where(first >= 0, samples.dist[np.maximum(first, 0)] + self.frame.resolution_m / 2.0, np.inf)
+
+
+def _check_confidence(confidence: float) -> float:
+    c = float(confidence)
+    if not (math.isfinite(c) and 0.0 <= c <= 1.0):
+        raise ValueError(f"confidence must be in [0, 1], got {confidence!r}")
+    return c
 
 
 @dataclass(frozen=True)

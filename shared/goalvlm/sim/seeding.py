@@ -96,8 +96,8 @@ def _pcg64_state(words: list[int]) -> tuple[int, int]:
 class StreamSeeder:
     """Hands out a generator reset to ``np.random.default_rng(row)`` for each row of an entropy matrix.
 
-    It is one generator, reused: finish drawing from a stream before asking for the next. Not thread-safe
-    (one seeder per detector instance)."""
+    It is one generator, reused: finish drawing from a stream before asking for the next. Not thread-safe:
+    the detector makes one per call."""
 
     def __init__(self) -> None:
         self._bit_generator = np.random.PCG64(0)
