@@ -90,7 +90,9 @@ class ValueMapConfig(_Section):
     score_radius_m: float = 0.5  # UCB is scored as the median within this radius of a point
     cone_falloff_power: float = 2.0  # confidence weight falls off as cos(angle from the optical axis)^p
     # how candidates' UCB scores are put on [0, 1]: "minmax" over the candidates (any spread, however small,
-    # becomes 0..1) or "prior" (divided by the prior's UCB mu0 + beta sigma0, so small spreads stay small)
+    # becomes 0..1) or "prior" (divided by the prior's UCB mu0 + beta sigma0, so small spreads stay small).
+    # "prior" against "minmax", train 0-15 / 16-31: SR 0.784 -> 0.804 / 0.773 -> 0.711, SPL 0.328 -> 0.348 /
+    # 0.330 -> 0.282 (paired first differing subtasks +3/-1, SPL sum +0.03 / +2/-2, +0.57): no gain that holds
     score_normalisation: Literal["minmax", "prior"] = "minmax"
 
 
