@@ -155,6 +155,24 @@ def test_deterministic_and_independent_of_other_prompts(encoder):
         assert high == [item for item in low if item[1] >= 0.3]
 
 
+def test_kept_similarities_and_biases_give_what_a_fresh_detector_gives(encoder):
+    # frames revisited in another order, with two prompt lists: the caches (text similarities per visible
+    # set, biases per instance, prompt hashes) must not change a single score
+    frames = list(_random_frames(10, seed=9))
+    # the same categories in the same places, described differently: a different visible set
+    frames += [_frame([(1, "sofa", f"the {colour} sofa", (20, 80, 10, 90), 2.0),
+                       (2, "mug", "a mug", (30, 50, 100, 120), 1.5)]) for colour in ("red", "blue")]
+    lists = [CATEGORIES, ["the red sofa", "the red mug on the table", "bed"]]
+    warm = SimDetector(encoder=encoder, seed=2)
+
+    def answer(detector, gt, prompts):
+        return [(d.prompt, d.score, d.box, d.mask.tobytes()) for d in detector.detect(None, prompts, 0.05, gt)]
+
+    for k in [*range(12), *reversed(range(12)), 3, 3, 7, 10, 11]:
+        prompts = lists[k % 2 or k >= 10]
+        assert answer(warm, frames[k], prompts) == answer(SimDetector(encoder=encoder, seed=2), frames[k], prompts)
+
+
 def test_seed_words_seed_the_same_stream_as_the_list_of_ints():
     # the per-frame streams are seeded from precomputed words: a different split would change every draw
     for values in ([0, 2, 2**64 - 1, 5], [7, 3, 0, 2**40], [2**70 + 3, 1, 2, 3]):

@@ -82,6 +82,7 @@ DEFAULT_DIFFICULTY: dict[str, float] = {
 
 _BIAS_CACHE_MAX = 100_000
 _BIAS_ROW_LISTS_MAX = 64  # distinct prompt lists whose bias rows are kept
+_SIMILARITY_SETS_MAX = 4096  # visible instance sets whose text similarities are kept, per prompt list
 
 
 class SimDetectorParams(BaseModel):
@@ -179,11 +180,14 @@ class SimDetector:
         self._encoder = encoder
         self.seed = int(seed)
         self._bias_cache: dict[tuple[int, str, str], float] = {}
-        # per prompt: its hash (seeds its noise streams) and its embedding in float64; pure functions of the
-        # prompt, kept because a policy asks for the same ~65 prompts every frame
-        self._prompt_cache: dict[str, tuple[int, np.ndarray]] = {}
+        # per prompt: its hash (seeds its noise streams), the hash as seed words, and its embedding in float64;
+        # pure functions of the prompt, kept because a policy asks for the same ~65 prompts every frame
+        self._prompt_cache: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
         # per prompt list, per (instance, category): the row of biases (see _bias_matrix)
         self._bias_rows: dict[tuple[str, ...], dict[tuple[int, str], np.ndarray]] = {}
+        # per prompt list, per visible set (the instances' texts in id order): the (prompts, instances) text
+        # similarities; consecutive frames mostly see the same instances (see _similarities)
+        self._similarity_sets: dict[tuple[str, ...], dict[tuple, np.ndarray]] = {}
 
     @property
     def encoder(self):
@@ -236,18 +240,40 @@ class SimDetector:
         # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
         # shape, which would make a prompt's scores depend on the other prompts of the request
         categories, described, descriptions = texts
-        prompt_emb = self._prompt(prompt)[1]
+        prompt_emb = self._prompt(prompt)[2]
         sims = categories @ prompt_emb
         if descriptions is not None:
             sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
         return sims
 
-    def _prompt(self, prompt: str) -> tuple[int, np.ndarray]:
+    def _similarities(self, visible: list[_Visible], prompts: list[str]) -> np.ndarray:
+        """``(prompts, instances)`` text similarities, each row exactly ``_text_similarity`` of its prompt.
+        The same visible set (same texts in the same order) gives the same matrices and so the very same
+        numbers: it is computed once per set and prompt list, and kept."""
+        use_description = self.params.use_description
+        key = tuple((v.info.category, v.info.description if use_description else "") for v in visible)
+        sets = self._similarity_sets.get(tuple(prompts))
+        if sets is None:
+            if len(self._similarity_sets) >= _BIAS_ROW_LISTS_MAX:
+                self._similarity_sets.clear()
+            sets = self._similarity_sets[tuple(prompts)] = {}
+        sims = sets.get(key)
+        if sims is None:
+            if len(sets) >= _SIMILARITY_SETS_MAX:
+                sets.clear()  # recomputed identically on demand: a cache, not state
+            texts = self._instance_texts(visible)
+            sims = sets[key] = np.stack([self._text_similarity(prompt, texts) for prompt in prompts])
+            sims.setflags(write=False)
+        return sims
+
+    def _prompt(self, prompt: str) -> tuple[int, np.ndarray, np.ndarray]:
         cached = self._prompt_cache.get(prompt)
         if cached is None:
             if len(self._prompt_cache) >= _BIAS_CACHE_MAX:
                 self._prompt_cache.clear()
-            cached = (_stable_hash(prompt), np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64))
+            digest = _stable_hash(prompt)
+            cached = (digest, _seed_words(digest),
+                      np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64))
             self._prompt_cache[prompt] = cached
         return cached
 
@@ -343,8 +369,10 @@ class SimDetector:
         miss_prob = np.array([min(1.0, p.miss_rate + p.hard_miss_gain * (1.0 - p.difficulty_of(v.info.category)))
                               for v in visible])
 
-        texts = self._instance_texts(visible)
-        hashes = [self._prompt(prompt)[0] for prompt in prompts]
+        # the similarities first: a text's embedding depends (in the last digits) on the batch it is first
+        # encoded in, and this keeps the order of first encodings (instance texts, then each prompt alone)
+        sims = self._similarities(visible, prompts)
+        cached = [self._prompt(prompt) for prompt in prompts]
         # every prompt keeps its own random stream, seeded by (frame, prompt) alone and drawn in full, so a
         # prompt's outcome depends neither on the other prompts of the request nor on the other instances;
         # only the arithmetic after the draws runs over all prompts at once
@@ -352,15 +380,15 @@ class SimDetector:
         noise = np.empty((num_prompts, num_visible))
         missed = np.empty((num_prompts, num_visible), bool)
         spurious = np.empty((num_prompts, 3))  # draw, pick, score
-        sims = np.empty((num_prompts, num_visible))
-        # the streams of np.random.default_rng(words), seeded all at once (goalvlm.sim.seeding); a seeder per
+        # the streams of np.random.default_rng([seed, 2, frame_key, prompt hash]) (the words of a list of ints
+        # are its values' words one after the other), seeded all at once (goalvlm.sim.seeding); a seeder per
         # call, so concurrent requests of a server never share a generator
-        streams = StreamSeeder().streams([_seed_words(self.seed, 2, frame_key, h) for h in hashes])
-        for k, (prompt, rng) in enumerate(zip(prompts, streams, strict=True)):
+        frame_words = _seed_words(self.seed, 2, frame_key)
+        streams = StreamSeeder().streams([np.concatenate((frame_words, words)) for _, words, _ in cached])
+        for k, rng in enumerate(streams):
             noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
             missed[k] = rng.random(num_visible) < miss_prob
             spurious[k] = rng.random(3)
-            sims[k] = self._text_similarity(prompt, texts)
         bias = self._bias_matrix(visible, prompts)
         confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
         scores = np.where(missed, 0.0, confidence * visibility)
@@ -374,7 +402,7 @@ class SimDetector:
         # most prompts fit nothing in view: only the others seed a mask stream
         for k in np.flatnonzero(((scores >= threshold) & (scores > 0.0)).any(axis=1)):
             prompt = prompts[k]
-            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, hashes[k]))
+            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, cached[k][0]))
             for j in np.argsort(-scores[k], kind="stable"):
                 score = float(scores[k, j])
                 if score < threshold or score <= 0.0:
