@@ -200,6 +200,8 @@ class GoalProjector:
         own = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
         own[rows - r0, cols - c0] = 1
         own = cv2.dilate(own, np.ones((3, 3), np.uint8)).astype(bool)
+        blocker = obstacle.copy()  # the obstacles that may block: all but the goal's own footprint
+        blocker[r0:r1, c0:c1] &= ~own
 
         # walk a subsample of the rays at half-cell steps, from one cell out of the camera to the point
         idx = np.unique(np.linspace(0, points.shape[0] - 1, min(points.shape[0], _MAX_WALL_CHECK_POINTS)).astype(int))
@@ -215,16 +217,14 @@ class GoalProjector:
         sr, sc = self.frame.world_to_cell(x + dx[:, None] * frac, y + dy[:, None] * frac)
         inside = self.frame.in_bounds(sr, sc) & along
         sr_c, sc_c = np.clip(sr, 0, n - 1), np.clip(sc, 0, n - 1)
-        hit = obstacle[sr_c, sc_c] & inside
-        in_own = (sr_c >= r0) & (sr_c < r1) & (sc_c >= c0) & (sc_c < c1)
-        in_own &= own[np.clip(sr_c - r0, 0, r1 - r0 - 1), np.clip(sc_c - c0, 0, c1 - c0 - 1)]
-        hit &= ~in_own
+        on_blocker = blocker[sr_c, sc_c]
+        hit = on_blocker & inside
         if crossed_only:
             # a ray grazing the wall a mirror or picture hangs on runs through the wall's cells (quantisation,
             # depth noise) up to the point and never comes out: only an obstacle the ray leaves again, the
             # margin before the point, stands between the camera and the point
             inside_all = self.frame.in_bounds(sr, sc) & (steps[None, :] < length[:, None])
-            hit_all = obstacle[sr_c, sc_c] & inside_all & ~in_own
+            hit_all = on_blocker & inside_all
             exits = hit_all[:, :-1] & ~hit_all[:, 1:] & along[:, :-1]
             blocked_sub = exits.any(axis=1)
         else:
