@@ -6,8 +6,8 @@ detector and the object memory ask for the same few labels over and over.
 Known limit of reproducibility: a string's embedding differs in its last float32 digits (up to ~2e-7) with
 the batch it is encoded in (padding length, BLAS shapes), and the cache keeps the first. An evaluation
 worker's results may therefore depend on the episodes it ran before. In practice no decision has flipped
-(the 50-episode val run repeated with other worker assignments matched exactly); encoding every string
-alone would remove it at ~3x the encoding cost (22 vs 8 ms a string on one core).
+(the 50-episode val run repeated, its episodes dealt to the two workers by timing, matched exactly);
+encoding every string alone would remove it at ~3x the encoding cost (22 vs 8 ms a string on one core).
 """
 
 from __future__ import annotations
