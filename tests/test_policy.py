@@ -247,6 +247,47 @@ def test_a_goal_detection_that_another_landmark_explains_better_is_dropped():
     assert agent.projector.confirmed is not None
 
 
+def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
+    """landmark_every_steps=3: the vocabulary on steps 1, 4, 7; a goal detection in between brings it back for
+    that frame, so the goal is still checked against its competitors."""
+    cfg = small_cfg()
+    cfg.policy.landmark_vocabulary = ["kitchen sink", "sofa"]
+    cfg.policy.landmark_every_steps = 3
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
+
+    class RecordingDetector(GoalBoxDetector):
+        goal_in_view = False
+
+        def __init__(self, goal_id):
+            super().__init__(goal_id)
+            self.asked: list[list[str]] = []
+
+        def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+            self.asked.append(list(prompts))
+            scores = {"bathroom sink": 0.7 if self.goal_in_view else 0.0, "kitchen sink": 0.95, "sofa": 0.9}
+            return [Detection(prompt=p, score=scores[p], box=(0, 0, 1, 1), mask=self.ids == self.goal_id)
+                    for p in prompts if scores[p] >= threshold]
+
+    det = RecordingDetector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask("bathroom sink")
+    for step in range(1, 8):
+        det.goal_in_view = step == 5
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+        if step in (1, 4, 7):
+            assert det.asked == [["bathroom sink", "kitchen sink", "sofa"]], step
+            assert agent._visible_labels == ["kitchen sink", "sofa"]
+        elif step == 5:
+            assert det.asked == [["bathroom sink"], ["kitchen sink", "sofa"]]
+        else:
+            assert det.asked == [["bathroom sink"]], step
+            assert agent._visible_labels == ["kitchen sink", "sofa"]  # the last step's labels stand
+        det.asked.clear()
+    # the one goal detection met its competitor on the same mask
+    assert agent.state.goal_rejections == {"looks more like kitchen sink": 1}
+
+
 def test_every_subtask_starts_with_a_look_around_that_a_sighting_cuts_short():
     cfg = small_cfg()
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])  # the goal is in the other room: nothing to see

@@ -149,6 +149,10 @@ class PolicyConfig(_Section):
             "mug", "bottle", "bowl", "cooking pot", "kettle", "car", "bicycle", "ladder", "toolbox",
         ]
     )
+    # the landmark vocabulary is asked on every k-th step only (1: every step), and on any frame where the goal
+    # is detected (its competitors must be checked there): the detector's cost is ~linear in prompts; steps
+    # without landmarks keep the last step's visible labels for the reasoner and add nothing to the memory
+    landmark_every_steps: int = Field(1, ge=1)
     memory_match_threshold: float = 0.80
     # a description's remembered instances are ranked by the other labels it names seen within this radius
     # ("the lamp next to the bed": the lamp with a bed beside it)

@@ -245,7 +245,7 @@ class NavigationAgent:
         # the frame's view rays serve both cones of this step: seen free space, and the value-map update
         rays = self.value_map.view_rays(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
         self._mark_seen_free_space(obs, rays)
-        detections = self._detect(obs)
+        detections, complete = self._detect(obs)
         goal_dets, head_missed = self._verified([d for d in detections if d.prompt == self.state.goal_text],
                                                 detections)
         best = max(goal_dets, key=lambda d: d.score, default=None)
@@ -279,8 +279,9 @@ class NavigationAgent:
         named = _best_label_per_mask([d for d in detections if id(d) not in unverified],
                                      self.cfg.goal.description_mask_iou)
         self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
-        self._visible_labels = sorted({d.prompt for d in detections
-                                       if d.prompt not in (self.state.goal_text, self._goal_head)})
+        if complete:  # else the last labels stand: the view has moved by one step
+            self._visible_labels = sorted({d.prompt for d in detections
+                                           if d.prompt not in (self.state.goal_text, self._goal_head)})
         confidence = self._step_confidence(best)
         self.value_map.fuse(confidence, rays, obstacle)
 
@@ -382,22 +383,33 @@ class NavigationAgent:
             self._approach_best, self._approach_stall = math.inf, 0
             self.state.inspections += 1
 
-    def _detect(self, obs: AgentObservation) -> list[Detection]:
+    def _detect(self, obs: AgentObservation) -> tuple[list[Detection], bool]:
+        """This frame's detections, and whether they answer every prompt of the step (False: the landmark
+        vocabulary was left out, see ``landmark_every_steps``)."""
         if self.detector is None or obs.rgb is None:
-            return []
-        prompts = [self.state.goal_text]
+            return [], True
+        goal_prompts = [self.state.goal_text]
         if self._goal_head is not None:
-            prompts.append(self._goal_head)
+            goal_prompts.append(self._goal_head)
+        landmarks = []
         if self.memory is not None or self.cfg.goal.reject_competitors:
-            prompts += [p for p in self.cfg.policy.landmark_vocabulary if p not in prompts]
+            landmarks = [p for p in self.cfg.policy.landmark_vocabulary if p not in goal_prompts]
+        every = self.cfg.policy.landmark_every_steps
+        with_landmarks = bool(landmarks) and (self.state.steps - 1) % every == 0
+        threshold = self.cfg.goal.detection_threshold
         try:
-            dets = self.detector.detect(obs.rgb, prompts, self.cfg.goal.detection_threshold, obs.ground_truth)
+            dets = self.detector.detect(obs.rgb, goal_prompts + (landmarks if with_landmarks else []), threshold,
+                                        obs.ground_truth)
+            if landmarks and not with_landmarks and any(d.prompt == self.state.goal_text for d in dets):
+                # a goal detection is checked against its competitors: ask the landmarks of this frame too
+                dets += self.detector.detect(obs.rgb, landmarks, threshold, obs.ground_truth)
+                with_landmarks = True
         except BackendUnavailable as exc:
             self.state.degraded["detector"] = str(exc) or "unavailable"
-            return []
+            return [], True
         self.state.degraded.pop("detector", None)
         self.state.detections += len(dets)
-        return dets
+        return dets, with_landmarks or not landmarks
 
     def _remember(self, detections: list[Detection], obs: AgentObservation, obstacle: np.ndarray,
                   projected: dict[int, GoalObservation | None]) -> None:
