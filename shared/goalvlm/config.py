@@ -151,7 +151,9 @@ class PolicyConfig(_Section):
     )
     # the landmark vocabulary is asked on every k-th step only (1: every step), and on any frame where the goal
     # is detected (its competitors must be checked there): the detector's cost is ~linear in prompts; steps
-    # without landmarks keep the last step's visible labels for the reasoner and add nothing to the memory
+    # without landmarks keep the last step's visible labels for the reasoner and add nothing to the memory.
+    # 2 against 1, train 0-15: SR 0.784 -> 0.722, SPL 0.328 -> 0.313 (paired first differing subtasks +0/-4,
+    # SPL sum -0.66) for +2.5 % agent steps/s with the sim detector: for slow detectors only
     landmark_every_steps: int = Field(1, ge=1)
     memory_match_threshold: float = 0.80
     # a description's remembered instances are ranked by the other labels it names seen within this radius
