@@ -82,7 +82,7 @@ DEFAULT_DIFFICULTY: dict[str, float] = {
 
 _BIAS_CACHE_MAX = 100_000
 _BIAS_ROW_LISTS_MAX = 64  # distinct prompt lists whose bias rows are kept
-_SIMILARITY_SETS_MAX = 4096  # visible instance sets whose text similarities are kept, per prompt list
+_SIMILARITY_SETS_MAX = 8192  # (prompt list, visible set) pairs whose text similarities are kept (~40 MB at most)
 
 
 class SimDetectorParams(BaseModel):
@@ -185,9 +185,9 @@ class SimDetector:
         self._prompt_cache: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
         # per prompt list, per (instance, category): the row of biases (see _bias_matrix)
         self._bias_rows: dict[tuple[str, ...], dict[tuple[int, str], np.ndarray]] = {}
-        # per prompt list, per visible set (the instances' texts in id order): the (prompts, instances) text
+        # per (prompt list, visible set: the instances' texts in id order): the (prompts, instances) text
         # similarities; consecutive frames mostly see the same instances (see _similarities)
-        self._similarity_sets: dict[tuple[str, ...], dict[tuple, np.ndarray]] = {}
+        self._similarity_sets: dict[tuple[tuple[str, ...], tuple], np.ndarray] = {}
 
     @property
     def encoder(self):
@@ -251,19 +251,16 @@ class SimDetector:
         The same visible set (same texts in the same order) gives the same matrices and so the very same
         numbers: it is computed once per set and prompt list, and kept."""
         use_description = self.params.use_description
-        key = tuple((v.info.category, v.info.description if use_description else "") for v in visible)
-        sets = self._similarity_sets.get(tuple(prompts))
-        if sets is None:
-            if len(self._similarity_sets) >= _BIAS_ROW_LISTS_MAX:
-                self._similarity_sets.clear()
-            sets = self._similarity_sets[tuple(prompts)] = {}
-        sims = sets.get(key)
+        key = (tuple(prompts),
+               tuple((v.info.category, v.info.description if use_description else "") for v in visible))
+        sims = self._similarity_sets.get(key)
         if sims is None:
-            if len(sets) >= _SIMILARITY_SETS_MAX:
-                sets.clear()  # recomputed identically on demand: a cache, not state
+            if len(self._similarity_sets) >= _SIMILARITY_SETS_MAX:
+                self._similarity_sets.clear()  # recomputed identically on demand: a cache, not state
             texts = self._instance_texts(visible)
-            sims = sets[key] = np.stack([self._text_similarity(prompt, texts) for prompt in prompts])
+            sims = np.stack([self._text_similarity(prompt, texts) for prompt in prompts])
             sims.setflags(write=False)
+            self._similarity_sets[key] = sims
         return sims
 
     def _prompt(self, prompt: str) -> tuple[int, np.ndarray, np.ndarray]:
