@@ -130,7 +130,9 @@ class PlanningConfig(_Section):
 
 class PolicyConfig(_Section):
     name: str = "goalvlm"  # goalvlm | nearest-frontier | random
-    vlm_weight_complement: float = 0.35  # w in U = (1-w) s_vlm + w v_ucb
+    # w in U = (1-w) s_vlm + w v_ucb. 0.15 against 0.35, train 0-15 / 16-31: SR 0.784 -> 0.814 / 0.773 -> 0.711,
+    # SPL 0.328 -> 0.326 / 0.330 -> 0.289: no gain that holds
+    vlm_weight_complement: float = 0.35
     replan_period_steps: int = 10
     use_reasoning: bool = True
     use_memory: bool = True
