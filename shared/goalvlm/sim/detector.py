@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -132,6 +133,14 @@ class _Visible:
     median_depth: float | None
 
 
+class _PromptKey(NamedTuple):
+    """What a prompt contributes to every frame: pure functions of its text."""
+
+    digest: int  # seeds its noise and mask streams
+    seed_words: np.ndarray  # the digest as SeedSequence words
+    embedding: np.ndarray  # float64
+
+
 def _seed_words(*values: int) -> np.ndarray:
     """The entropy ``np.random.SeedSequence`` makes of a list of non-negative ints (each split into 32-bit
     words, least significant first), as one uint32 array: seeding from it gives the very same stream, without
@@ -180,9 +189,8 @@ class SimDetector:
         self._encoder = encoder
         self.seed = int(seed)
         self._bias_cache: dict[tuple[int, str, str], float] = {}
-        # per prompt: its hash (seeds its noise streams), the hash as seed words, and its embedding in float64;
-        # pure functions of the prompt, kept because a policy asks for the same ~65 prompts every frame
-        self._prompt_cache: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
+        # per prompt, kept because a policy asks for the same ~65 prompts every frame
+        self._prompt_cache: dict[str, _PromptKey] = {}
         # per prompt list, per (instance, category): the row of biases (see _bias_matrix)
         self._bias_rows: dict[tuple[str, ...], dict[tuple[int, str], np.ndarray]] = {}
         # per (prompt list, visible set: the instances' texts in id order): the (prompts, instances) text
@@ -225,7 +233,7 @@ class SimDetector:
         return visible
 
     def _instance_texts(self, visible: list[_Visible]) -> tuple[np.ndarray, list[int], np.ndarray | None]:
-        """The visible instances' category and description embeddings (float64), once per request."""
+        """The visible instances' category and description embeddings (float64), once per visible set."""
         categories = np.asarray(self.encoder.encode([v.info.category for v in visible]), dtype=np.float64)
         described = []
         if self.params.use_description:
@@ -240,7 +248,7 @@ class SimDetector:
         # one prompt at a time and in float64: a batched matrix product rounds differently with the batch
         # shape, which would make a prompt's scores depend on the other prompts of the request
         categories, described, descriptions = texts
-        prompt_emb = self._prompt(prompt)[2]
+        prompt_emb = self._prompt(prompt).embedding
         sims = categories @ prompt_emb
         if descriptions is not None:
             sims[described] = np.maximum(sims[described], descriptions @ prompt_emb)
@@ -263,16 +271,16 @@ class SimDetector:
             self._similarity_sets[key] = sims
         return sims
 
-    def _prompt(self, prompt: str) -> tuple[int, np.ndarray, np.ndarray]:
-        cached = self._prompt_cache.get(prompt)
-        if cached is None:
+    def _prompt(self, prompt: str) -> _PromptKey:
+        key = self._prompt_cache.get(prompt)
+        if key is None:
             if len(self._prompt_cache) >= _BIAS_CACHE_MAX:
                 self._prompt_cache.clear()
             digest = _stable_hash(prompt)
-            cached = (digest, _seed_words(digest),
-                      np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64))
-            self._prompt_cache[prompt] = cached
-        return cached
+            key = _PromptKey(digest, _seed_words(digest),
+                             np.asarray(self.encoder.encode([prompt])[0], dtype=np.float64))
+            self._prompt_cache[prompt] = key
+        return key
 
     def _bias(self, iid: int, category: str, prompt: str) -> float:
         key = (iid, category, prompt)
@@ -369,7 +377,7 @@ class SimDetector:
         # the similarities first: a text's embedding depends (in the last digits) on the batch it is first
         # encoded in, and this keeps the order of first encodings (instance texts, then each prompt alone)
         sims = self._similarities(visible, prompts)
-        cached = [self._prompt(prompt) for prompt in prompts]
+        keys = [self._prompt(prompt) for prompt in prompts]
         # every prompt keeps its own random stream, seeded by (frame, prompt) alone and drawn in full, so a
         # prompt's outcome depends neither on the other prompts of the request nor on the other instances;
         # only the arithmetic after the draws runs over all prompts at once
@@ -381,7 +389,7 @@ class SimDetector:
         # are its values' words one after the other), seeded all at once (goalvlm.sim.seeding); a seeder per
         # call, so concurrent requests of a server never share a generator
         frame_words = _seed_words(self.seed, 2, frame_key)
-        streams = StreamSeeder().streams([np.concatenate((frame_words, words)) for _, words, _ in cached])
+        streams = StreamSeeder().streams([np.concatenate((frame_words, key.seed_words)) for key in keys])
         for k, rng in enumerate(streams):
             noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
             missed[k] = rng.random(num_visible) < miss_prob
@@ -399,7 +407,7 @@ class SimDetector:
         # most prompts fit nothing in view: only the others seed a mask stream
         for k in np.flatnonzero(((scores >= threshold) & (scores > 0.0)).any(axis=1)):
             prompt = prompts[k]
-            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, cached[k][0]))
+            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, keys[k].digest))
             for j in np.argsort(-scores[k], kind="stable"):
                 score = float(scores[k, j])
                 if score < threshold or score <= 0.0:
