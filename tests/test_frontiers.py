@@ -99,6 +99,30 @@ def test_distances_are_geodesic_from_the_agent():
     assert [f.distance_m for f in given] == [f.distance_m for f in found]
 
 
+def test_a_block_marched_distance_field_keeps_the_regions_and_their_distances_within_a_block():
+    obstacle, explored = room_map()
+    obstacle[5:25, 17] = True  # a wall through the room ...
+    obstacle[20, 17] = False  # ... with a one-cell gap, which blocks of 2 must keep open
+    agent = (12, 25)
+    exact = extract_frontiers(obstacle, explored, agent, CFG, max_candidates=0)
+    coarse_cfg = CFG.model_copy(update={"distance_field_block_cells": 2})
+    coarse = extract_frontiers(obstacle, explored, agent, coarse_cfg, max_candidates=0)
+    assert set(map(cell_set, coarse)) == set(map(cell_set, exact))
+    by_cells = {cell_set(f): f for f in exact}
+    behind_the_wall = 0
+    for f in coarse:
+        e = by_cells[cell_set(f)]
+        assert f.reachable and e.reachable
+        assert f.waypoint == e.waypoint or math.dist(f.waypoint, e.waypoint) <= 2
+        # within a block's diagonal of the exact path, per side of the path, and never shorter than a straight line
+        assert abs(f.distance_m - e.distance_m) <= 2 * math.sqrt(2) * 2 * 0.05 + 1e-9
+        assert f.distance_m >= math.dist(agent, f.waypoint) * 0.05 - 2 * math.sqrt(2) * 0.05
+        behind_the_wall += f.waypoint[1] < 17
+    assert behind_the_wall  # reached through the one-cell gap
+    with pytest.raises(ValueError):
+        FrontierConfig(distance_field_block_cells=0)
+
+
 def blocks_map() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """All explored and free except square unknown blocks: one small block near the agent, five big far ones."""
     obstacle = np.zeros((200, 200), bool)

@@ -10,6 +10,7 @@ from goalvlm.goal_projector import (
     REJECT_NO_DEPTH,
     GoalObservation,
     GoalProjector,
+    _median_surface,
 )
 from goalvlm.mapping import SemanticMap
 from goalvlm.synthetic import Box, render_depth
@@ -221,6 +222,45 @@ def test_the_mask_boundary_band_on_a_nearer_neighbour_does_not_pull_the_goal_clo
     whole = cfg.model_copy(deep=True)
     whole.goal.mask_erode_px = 0
     assert nearest_x(whole) < target.lo[0] - 0.2  # what the erosion prevents: cells on the board
+
+
+def test_an_occluder_covering_a_third_of_the_mask_does_not_pull_the_goal_closer(cfg, intr):
+    """A segmenter that takes in much of a board half a metre in front of the target (a third of the mask:
+    more than the low depth percentile's share, so the percentile band keeps it) must not put goal cells on
+    the board: the agent would stop a metre and more from the target."""
+    pose = (0.0, 0.0, 0.0)
+    target = Box(3.6, -0.15, 3.9, 0.15, 0.0, 0.6)
+    board = Box(3.05, 0.0, 3.1, 0.4, 0.0, 0.45)
+    depth, ids = render_depth(intr, pose, cfg.camera.height_m, [target, board])
+    mask = cv2.dilate((ids == 1).astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool) & (ids >= 1)
+    assert 0.25 < (mask & (ids == 2)).sum() / mask.sum() < 0.45
+
+    def nearest_x(gap):
+        c = cfg.model_copy(deep=True)
+        c.goal.depth_gap_m = gap
+        projector = GoalProjector(c, SemanticMap(c).frame)
+        obs = projector.project(mask, depth, pose, intr)
+        assert obs is not None and obs.accepted
+        x, _ = projector.frame.cell_to_world(*obs.cells)
+        return float(x.min()), obs.centroid_world
+
+    res = cfg.mapping.resolution_m
+    x_min, centroid = nearest_x(0.2)
+    assert x_min >= target.lo[0] - 1.5 * res
+    assert target.lo[0] - res <= centroid[0] <= target.hi[0]
+    assert nearest_x(None)[0] < board.hi[0] + res  # without the split: cells on the board
+
+
+def test_median_surface_keeps_the_run_of_depths_that_holds_the_median():
+    z = np.array([3.08, 3.6, 3.08, 3.65, 3.7, 5.0, 3.62, 3.63])
+    vs, us = np.arange(z.size), np.arange(z.size) * 2
+    kv, ku, kz = _median_surface(vs, us, z, 0.2)
+    assert kz.tolist() == [3.6, 3.65, 3.7, 3.62, 3.63]  # image order kept
+    assert kv.tolist() == [1, 3, 4, 6, 7] and ku.tolist() == [2, 6, 8, 12, 14]
+    same = _median_surface(vs, us, np.linspace(2.0, 3.0, 8), 0.2)  # no jump: everything
+    assert same[2].size == 8
+    far = _median_surface(vs, us, np.array([1.0, 1.05, 1.1, 2.0, 2.1]), 0.2)  # the median on the near run
+    assert far[2].tolist() == [1.0, 1.05, 1.1]
 
 
 def test_a_mask_too_small_to_erode_is_projected_whole(cfg, intr):

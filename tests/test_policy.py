@@ -445,10 +445,12 @@ def test_an_agent_that_could_not_reach_the_shared_goal_hands_it_to_the_teammate_
     assert not near.gave_up_on(goal)  # a new subtask forgets it
 
 
-def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_up():
+@pytest.mark.parametrize("refuse_within_m", [None, 1.5, 2.5])
+def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_up(refuse_within_m):
     from goalvlm.goal_projector import ConfirmedGoal
 
     cfg = small_cfg()
+    cfg.policy.refuse_abandoned_within_m = refuse_within_m
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
     agent = NavigationAgent(cfg, 0)
     agent.start_subtask("refrigerator")
@@ -464,6 +466,36 @@ def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_
         held.append(agent.projector.confirmed is not None)
     assert all(held[:cfg.policy.approach_stall_steps]) and not held[-1]
     assert agent.gave_up_on(goal)
+    # stuck 2 m from it: its own sightings are refused only where that is within the configured distance
+    assert agent._abandoned_here(goal.centroid_world) == (refuse_within_m == 2.5)
+
+
+@pytest.mark.parametrize("refuse", [True, False])
+def test_a_goal_dropped_for_a_stalled_approach_near_it_is_not_confirmed_again_by_the_same_agent(refuse):
+    cfg = small_cfg()
+    goal_id = len(world_boxes())
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])  # facing the goal
+    det = GoalBoxDetector(goal_id)
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask("refrigerator")
+    agent._abandoned_goals.append((0.5, 1.5))  # where it gave the goal up earlier in this subtask
+    if refuse:
+        agent._refused_goals.append((0.5, 1.5))  # ... stuck next to it (refuse_abandoned_within_m)
+    for _ in range(4):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    if refuse:
+        assert agent.projector.confirmed is None
+        assert agent.state.goal_rejections["dropped here"] == 4
+        assert agent.state.goal_detections == 4
+    else:
+        assert agent.projector.confirmed is not None
+    # with the goal dropped somewhere else, the same sightings confirm it
+    agent._refused_goals[:] = [(-2.0, -1.5)]
+    for _ in range(2):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    assert agent.projector.confirmed is not None
 
 
 def test_the_goal_wall_check_ignores_tall_cells_where_an_agent_has_stood():

@@ -107,6 +107,22 @@ def test_same_pose_same_frame_and_other_pose_other_frame(scene, intr):
     assert (a.depth != c.depth).any()
 
 
+def test_a_frame_without_colour_has_the_same_depth_and_ids(scene, renderer, intr):
+    mirror = scene.instances[4]
+    views = [
+        ((0.0, float(mirror.center[1]), math.pi), math.radians(15), (), 4),  # the mirror's 2nd ray sets depth
+        ((0.0, 0.0, 0.0), 0.0, [OtherAgent(1.0, 0.0, 0.17, 1.41, agent_id=1)], agent_instance_id(1)),
+        ((0.5, -0.2, 2.0), 0.0, (), 0),
+    ]
+    for pose, elevation, agents, shown in views:
+        full = renderer.render(pose, H_CAM, elevation=elevation, other_agents=agents)
+        bare = renderer.render(pose, H_CAM, elevation=elevation, other_agents=agents, color=False)
+        assert bare.rgb is None and full.rgb is not None
+        np.testing.assert_array_equal(bare.depth, full.depth)
+        np.testing.assert_array_equal(bare.instance_ids, full.instance_ids)
+        assert (bare.instance_ids == shown).sum() > 20
+
+
 def test_agents_are_visible_and_occluded_by_walls(renderer, intr):
     mid_r, mid_c = intr.height // 2, intr.width // 2
     f = renderer.render((0.0, 0.0, 0.0), H_CAM, other_agents=[OtherAgent(1.0, 0.0, 0.17, 1.41, agent_id=3)])

@@ -53,6 +53,11 @@ class GoalConfig(_Section):
     depth_percentile_low: float = 10.0  # inlier band of depths inside a mask
     depth_percentile_high: float = 60.0
     depth_inlier_margin_m: float = 0.30
+    # a jump of more than this between consecutive sorted depths of a mask splits it into surfaces, and
+    # only the surface holding the median depth is the object (None: no split). An occluder or a neighbour
+    # in front that covers more than the low percentile's share of the mask would otherwise pull the goal's
+    # nearest cell towards the agent, which then stops outside success range
+    depth_gap_m: float | None = Field(None, gt=0.0)
     # the mask is eroded by this many pixels before projection (boundary pixels belong to the neighbours);
     # masks whose core would keep fewer than max(min pixels, a quarter of the mask) are projected whole
     mask_erode_px: int = Field(2, ge=0)
@@ -100,6 +105,10 @@ class FrontierConfig(_Section):
     max_candidates: int = 4  # K
     min_size_cells: int = 10
     fill_pocket_max_cells: int = 20  # unexplored pockets up to this size are filled first
+    # the agent's distance field that ranks frontiers is marched on blocks of this many cells a side (1: on
+    # the map's cells). Frontiers are re-extracted whenever the one an agent heads to gets explored -- most
+    # steps -- and the march is most of that cost; blocks of 2 cut it ~4x, for distances within a block
+    distance_field_block_cells: int = Field(1, ge=1)
 
 
 class PlanningConfig(_Section):
@@ -183,6 +192,12 @@ class PolicyConfig(_Section):
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it
     tall_obstacle_min_m: float = 1.0  # obstacle points this high block a line of sight (the goal wall check)
     approach_stall_steps: int = 40  # approaching a goal without getting 10 cm closer for this long: drop it
+    # a goal this agent dropped for a stalled approach within this distance of it (m; None: never) is not
+    # confirmed again by its own detections in the subtask: the next sighting re-confirmed it at once, the
+    # agent pushed against the same unmapped obstacle next to it until the budget ran out, and a teammate
+    # holding the same goal waited, as the agent was nearer. Dropped from afar (a detour the plan found
+    # late), the goal is approached again when seen again
+    refuse_abandoned_within_m: float | None = Field(None, gt=0.0)
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped
     give_up_no_frontier_steps: int = 24  # no frontier and no goal for this long: STOP

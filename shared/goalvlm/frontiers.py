@@ -121,7 +121,7 @@ def extract_frontiers(
             min(int(rows.min()), agent[0]) - m, max(int(rows.max()), agent[0]) + m + 1,
             min(int(cols.min()), agent[1]) - m, max(int(cols.max()), agent[1]) + m + 1,
         )
-        distance_field = geodesic_distance(trav, source, window=window)
+        distance_field = _agent_distance_field(trav, source, window, cfg.distance_field_block_cells)
     elif distance_field.shape != obstacle.shape:
         raise ValueError(f"distance_field has shape {distance_field.shape}, expected {obstacle.shape}")
 
@@ -159,6 +159,30 @@ def extract_frontiers(
         Frontier(frontier_id=k, cells=g[0], size=g[1], centroid=g[2], waypoint=g[3], distance_m=g[4], priority=g[5])
         for k, g in enumerate(ranked)
     ]
+
+
+def _agent_distance_field(traversable: np.ndarray, source: np.ndarray, window: tuple[int, int, int, int],
+                          block: int) -> np.ndarray:
+    """``geodesic_distance`` over ``window``, marched on ``block`` x ``block`` cell blocks when ``block`` > 1:
+    a block is traversable where any of its cells is (so a passage one cell wide stays open), and every
+    cell takes its block's distance in cells (``inf`` outside the window and where unreachable)."""
+    if block == 1:
+        return geodesic_distance(traversable, source, window=window)
+    h, w = traversable.shape
+    r0, r1 = max(window[0], 0), min(window[1], h)
+    c0, c1 = max(window[2], 0), min(window[3], w)
+    nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
+
+    def blocks(grid: np.ndarray) -> np.ndarray:
+        padded = np.zeros((nr * block, nc * block), bool)  # the window, padded to whole blocks
+        padded[: r1 - r0, : c1 - c0] = grid[r0:r1, c0:c1]
+        return padded.reshape(nr, block, nc, block).any(axis=(1, 3))
+
+    coarse = geodesic_distance(blocks(traversable), blocks(source & traversable)) * block
+    out = np.full((h, w), np.inf)
+    out[r0:r1, c0:c1] = np.repeat(np.repeat(coarse, block, axis=0), block, axis=1)[: r1 - r0, : c1 - c0]
+    out[source & traversable] = 0.0
+    return out
 
 
 def _waypoint(

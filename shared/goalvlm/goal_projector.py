@@ -32,6 +32,7 @@ from goalvlm.mapping import check_depth, check_pose, valid_depth_mask
 REJECT_NO_DEPTH = "no_valid_depth"
 REJECT_BEHIND_WALL = "behind_wall"
 REJECT_OUTSIDE_MAP = "outside_map"
+REJECT_ABANDONED = "dropped here"  # set by the policy: where this agent gave a stalled approach up
 _MAX_WALL_CHECK_POINTS = 256
 _BLOCKED_FRACTION_REJECT = 0.5
 
@@ -133,6 +134,8 @@ class GoalProjector:
         if vs.size == 0:
             return GoalObservation(rejected_reason=REJECT_NO_DEPTH, n_mask_pixels=n_mask)
         z = depth[vs, us]
+        if gcfg.depth_gap_m is not None:
+            vs, us, z = _median_surface(vs, us, z, gcfg.depth_gap_m)
         lo, hi = np.percentile(z, [gcfg.depth_percentile_low, gcfg.depth_percentile_high])
         inlier = (z >= lo - gcfg.depth_inlier_margin_m) & (z <= hi + gcfg.depth_inlier_margin_m)
         vs, us, z = vs[inlier], us[inlier], z[inlier]
@@ -301,3 +304,20 @@ class GoalProjector:
     @staticmethod
     def _distance(a: tuple[float, float], b: tuple[float, float]) -> float:
         return math.hypot(a[0] - b[0], a[1] - b[1])
+
+
+def _median_surface(vs: np.ndarray, us: np.ndarray, z: np.ndarray, gap_m: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mask pixels on the surface that holds the median depth: depths sorted, split wherever two
+    consecutive ones differ by more than ``gap_m``."""
+    order = np.argsort(z, kind="stable")
+    zs = z[order]
+    cut = np.flatnonzero(np.diff(zs) > gap_m) + 1  # first index of each later surface
+    if cut.size == 0:
+        return vs, us, z
+    mid = (zs.size - 1) // 2
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [zs.size]])
+    k = int(np.searchsorted(ends, mid, side="right"))
+    keep = np.sort(order[starts[k]:ends[k]])
+    return vs[keep], us[keep], z[keep]

@@ -20,6 +20,7 @@ approach the goal the same way, so comparisons isolate the exploration strategy.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -32,7 +33,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, extract_frontiers
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
-from goalvlm.goal_projector import ConfirmedGoal, GoalObservation, GoalProjector
+from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
 from goalvlm.language import head_noun, is_description
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
@@ -186,6 +187,7 @@ class NavigationAgent:
         # confirmed goals this agent could not get closer to in this subtask: not adopted from a teammate again
         # (the teammate that holds it walks there instead of waiting on an agent that is stuck)
         self._abandoned_goals: list[tuple[float, float]] = []
+        self._refused_goals: list[tuple[float, float]] = []  # abandoned near the goal: see refuse_abandoned_within_m
 
     # ------------------------------------------------------------------ task
     def start_subtask(self, goal_text: str) -> None:
@@ -214,6 +216,7 @@ class NavigationAgent:
         self._inspected = []
         self._blacklist = []
         self._abandoned_goals = []
+        self._refused_goals = []
         self._second_pass = False
         self._scan_left = self.cfg.policy.start_scan_turns
         # a new target is looked for up close again (what was seen from afar may hold it)
@@ -256,6 +259,8 @@ class NavigationAgent:
                                               self._goal_sight_blockers(obstacle),
                                               camera_height_m=obs.camera_height_m,
                                               walls_crossed_only=self.cfg.goal.wall_check_crossed_only)
+        if goal_obs is not None and goal_obs.accepted and self._abandoned_here(goal_obs.centroid_world):
+            goal_obs = dataclasses.replace(goal_obs, rejected_reason=REJECT_ABANDONED)
         if best is not None:
             self.state.goal_detections += 1
             if goal_obs is None or not goal_obs.accepted:
@@ -386,7 +391,7 @@ class NavigationAgent:
     def _detect(self, obs: AgentObservation) -> tuple[list[Detection], bool]:
         """This frame's detections, and whether they answer every prompt of the step (False: the landmark
         vocabulary was left out, see ``landmark_every_steps``)."""
-        if self.detector is None or obs.rgb is None:
+        if self.detector is None or (obs.rgb is None and obs.ground_truth is None):
             return [], True
         goal_prompts = [self.state.goal_text]
         if self._goal_head is not None:
@@ -719,6 +724,9 @@ class NavigationAgent:
             self.state.why = "goal approach stalled: dropped, exploring"
             if source == "detector":
                 self._abandoned_goals.append(self.projector.confirmed.centroid_world)
+                refuse = self.cfg.policy.refuse_abandoned_within_m
+                if refuse is not None and near <= refuse:
+                    self._refused_goals.append(self.projector.confirmed.centroid_world)
             self.projector.reset()
             self._approach_best, self._approach_stall = math.inf, 0
             if source != "detector":
@@ -745,6 +753,12 @@ class NavigationAgent:
         radius = self.cfg.goal.same_place_radius_m
         gx, gy = goal.centroid_world
         return any(math.hypot(gx - x, gy - y) <= radius for x, y in self._abandoned_goals)
+
+    def _abandoned_here(self, xy: tuple[float, float]) -> bool:
+        """A goal sighting where this agent, stuck near it, dropped a goal in this subtask
+        (``PolicyConfig.refuse_abandoned_within_m``)."""
+        radius = self.cfg.goal.same_place_radius_m
+        return any(math.hypot(xy[0] - x, xy[1] - y) <= radius for x, y in self._refused_goals)
 
     def _forget_bump_marks(self) -> bool:
         """Clear the controller's collision marks; False when there were none to clear."""

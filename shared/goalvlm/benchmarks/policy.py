@@ -10,15 +10,13 @@ from goalvlm.benchmarks import prefixed
 
 
 def _setup(num_agents: int):
-    from goalvlm.evaluation.runner import _agent_observation, build_team, config_for
+    from goalvlm.evaluation.runner import _agent_observation, build_team, build_world, config_for
     from goalvlm.sim.episodes import generate_episode
-    from goalvlm.sim.world import World
 
     options = {"split": "val", "agents": num_agents, "policy": "goalvlm"}
     cfg = config_for(options)
     episode = generate_episode("val", 0, num_agents=num_agents)
-    world = World(episode.load_scene(), cfg, num_agents=num_agents, seed=episode.seed,
-                  start_poses=episode.start_poses)
+    world = build_world(cfg, episode)
     team = build_team(cfg, num_agents, episode.seed)
     team.start_subtask(episode.tasks[0].goal_text)
     return world, team, _agent_observation

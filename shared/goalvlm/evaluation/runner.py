@@ -77,15 +77,23 @@ def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
     return Team(agents, allocation=cfg.coordination.allocation)
 
 
+def build_world(cfg: GoalVLMConfig, episode, scene=None):
+    """The simulator for ``episode``, as the evaluator runs it."""
+    from goalvlm.sim.world import World
+
+    scene = scene if scene is not None else episode.load_scene()
+    # the sim detector answers from the instance ids and never looks at the image: skip the shading
+    return World(scene, cfg, num_agents=len(episode.start_poses), seed=episode.seed,
+                 start_poses=episode.start_poses, color=cfg.detector.backend != "sim")
+
+
 def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
                 trace: EpisodeTrace | None = None, scene=None) -> tuple[EpisodeResult, dict[str, Any]]:
     """Run every subtask of ``episode`` (a ``goalvlm.sim.episodes.Episode``); returns the scored result
     and run statistics. ``scene`` saves regenerating the house when the caller has it."""
-    from goalvlm.sim.world import World
-
     scene = scene if scene is not None else episode.load_scene()
     num_agents = len(episode.start_poses)
-    world = World(scene, cfg, num_agents=num_agents, seed=episode.seed, start_poses=episode.start_poses)
+    world = build_world(cfg, episode, scene)
     team = build_team(cfg, num_agents, episode.seed)
     if cfg.detector.backend == "sim":
         # one batched encoding of every label the simulated detector will compare prompts with

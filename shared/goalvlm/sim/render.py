@@ -78,7 +78,7 @@ class OtherAgent:
 
 @dataclass
 class Frame:
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None when rendered without colour
     depth: np.ndarray  # (H, W) float32, metres along the optical axis, 0 = no hit
     instance_ids: np.ndarray  # (H, W) int32, see module doc
 
@@ -221,9 +221,12 @@ class Renderer:
         camera_height: float,
         elevation: float = 0.0,
         other_agents: Sequence = (),
+        color: bool = True,
     ) -> Frame:
         """One frame from ``pose = (x, y, theta)``; ``other_agents``: ``OtherAgent`` or
-        ``(x, y, radius, height[, agent_id])`` tuples (agent id defaults to the list index)."""
+        ``(x, y, radius, height[, agent_id])`` tuples (agent id defaults to the list index). Without
+        ``color`` the frame has depth and instance ids only (identical to the coloured frame's), for
+        consumers that never look at the image: the sim detector answers from the instance ids."""
         if len(pose) != 3 or not all(math.isfinite(float(v)) for v in (*pose, camera_height, elevation)):
             raise ValueError(f"pose (x, y, theta), camera height and elevation must be finite, got {pose}, "
                              f"{camera_height}, {elevation}")
@@ -235,8 +238,10 @@ class Renderer:
         depth = np.where(hit, t, np.float32(0.0))
         ids = np.take(self._face_instance, prim)
         # all primary rays start at the camera, so the side of a face they meet is per face, not per ray
-        back_face = np.append(np.einsum("ij,ij->i", self._normals[:-1], origin - self._face_point) < 0, False)
-        rgb = self._shade(prim, hit, np.take(back_face, prim), origin + dirs * depth[:, None])
+        rgb = None
+        if color:
+            back_face = np.append(np.einsum("ij,ij->i", self._normals[:-1], origin - self._face_point) < 0, False)
+            rgb = self._shade(prim, hit, np.take(back_face, prim), origin + dirs * depth[:, None])
         if self._has_special:
             self._mirror_and_glass(prim, hit, t, dirs, origin, depth, rgb)
 
@@ -245,7 +250,7 @@ class Renderer:
 
         h, w = self.intr.height, self.intr.width
         return Frame(
-            rgb=rgb.astype(np.uint8).reshape(h, w, 3),  # every colour is <= 255 by construction
+            rgb=None if rgb is None else rgb.astype(np.uint8).reshape(h, w, 3),  # every colour is <= 255
             depth=depth.reshape(h, w),
             instance_ids=ids.reshape(h, w),
         )
@@ -265,7 +270,7 @@ class Renderer:
         return rgb
 
     def _mirror_and_glass(self, prim: np.ndarray, hit: np.ndarray, t: np.ndarray, dirs: np.ndarray,
-                          origin: np.ndarray, depth: np.ndarray, rgb: np.ndarray) -> None:
+                          origin: np.ndarray, depth: np.ndarray, rgb: np.ndarray | None) -> None:
         """One secondary ray for mirror and glass pixels, as a real RGB-D sensor sees them: a mirror shows
         (and ranges) the reflected room at the folded path length, a pane of glass is mostly transparent to
         colour and fully to depth. The instance id stays the mirror's / pane's."""
@@ -283,11 +288,12 @@ class Renderer:
         o2 = (p + d2 * step[:, None]).astype(np.float32)
         hits = self._embree.run(o2, d2, dists=np.full(len(sel), self.max_range_m, np.float32), output=1)
         prim2, hit2, t2 = self._hit_faces(hits)
-        # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
-        back2 = np.einsum("ij,ij->i", hits["Ng"], d2) > 0
-        rgb2 = self._shade(prim2, hit2, back2, o2 + d2 * t2[:, None])
-        keep = np.where(is_mirror, MIRROR_TINT, GLASS_TINT).astype(np.float32)[:, None]
-        rgb[sel] = keep * rgb[sel] + (1.0 - keep) * rgb2
+        if rgb is not None:
+            # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
+            back2 = np.einsum("ij,ij->i", hits["Ng"], d2) > 0
+            rgb2 = self._shade(prim2, hit2, back2, o2 + d2 * t2[:, None])
+            keep = np.where(is_mirror, MIRROR_TINT, GLASS_TINT).astype(np.float32)[:, None]
+            rgb[sel] = keep * rgb[sel] + (1.0 - keep) * rgb2
         depth[sel] = np.where(hit2, t[sel] + step + t2, np.float32(0.0))
 
     def _agent_pixels(self, agent: OtherAgent, origin: np.ndarray, rot: np.ndarray) -> np.ndarray | None:
@@ -318,7 +324,7 @@ class Renderer:
         return (rows * intr.width + cols).ravel()
 
     def _compose_agent(self, agent: OtherAgent, origin: np.ndarray, rot: np.ndarray, dirs: np.ndarray,
-                       depth: np.ndarray, ids: np.ndarray, rgb: np.ndarray, hit: np.ndarray) -> None:
+                       depth: np.ndarray, ids: np.ndarray, rgb: np.ndarray | None, hit: np.ndarray) -> None:
         """Intersect the rays near the agent with its cylinder (side and top cap), keep the nearer surface."""
         px, py, oz = float(origin[0]) - agent.x, float(origin[1]) - agent.y, float(origin[2])
         if px * px + py * py <= agent.radius * agent.radius:
@@ -345,12 +351,14 @@ class Renderer:
             return
         sel = idx[nearer]
         tt, on_side = t_agent[nearer], side_ok[nearer]
+        depth[sel] = tt
+        ids[sel] = agent_instance_id(agent.agent_id)
+        hit[sel] = True
+        if rgb is None:
+            return
         normal = np.zeros((len(sel), 3), np.float32)
         normal[:, 0] = np.where(on_side, (px + tt * dx[nearer]) / agent.radius, 0.0)
         normal[:, 1] = np.where(on_side, (py + tt * dy[nearer]) / agent.radius, 0.0)
         normal[:, 2] = np.where(on_side, 0.0, 1.0)
         shade = _shade_of(normal @ LIGHT_DIRECTION)
-        depth[sel] = tt
-        ids[sel] = agent_instance_id(agent.agent_id)
         rgb[sel] = AGENT_COLORS[agent.agent_id % len(AGENT_COLORS)][None] * shade[:, None]
-        hit[sel] = True

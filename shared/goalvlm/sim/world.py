@@ -50,7 +50,7 @@ class Observation:
 
     agent_id: int
     step: int
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None from a world built with color=False
     depth: np.ndarray  # (H, W) float32 metres along the optical axis, 0 = invalid
     instance_ids: np.ndarray  # (H, W) int32, see goalvlm.sim.render
     pose: tuple[float, float, float]  # x, y, theta of the body (world frame)
@@ -125,8 +125,12 @@ class World:
         renderer: Renderer | None = None,
         noise: ActuationNoise | None = None,
         agent_height_m: float = AGENT_HEIGHT_M,
+        color: bool = True,
     ):
+        """``color=False``: observations carry no RGB image (``rgb`` is None; depth, instance ids and ground
+        truth are the same), which saves the shading when only the sim detector looks at them."""
         self.cfg = cfg or GoalVLMConfig()
+        self.color = bool(color)
         self.scene = scene
         self.num_agents = int(self.cfg.sim.num_agents if num_agents is None else num_agents)
         if self.num_agents < 1:
@@ -187,7 +191,8 @@ class World:
     # ------------------------------------------------------------------ sensing
     def observe(self, agent_id: int) -> Observation:
         agent = self._agent(agent_id)
-        frame = self.renderer.render(agent.pose, self.camera_height, self.elevation, self.other_agents(agent_id))
+        frame = self.renderer.render(agent.pose, self.camera_height, self.elevation, self.other_agents(agent_id),
+                                     color=self.color)
         visible = np.unique(frame.instance_ids)
         infos: dict[int, InstanceInfo] = {}
         for iid in visible.tolist():
