@@ -70,6 +70,24 @@ def test_environment_overrides_are_part_of_the_configuration(run_dir, monkeypatc
     assert "env" not in run_options(build_parser().parse_args(args))
 
 
+def test_chains_cut_to_their_first_subtasks_are_another_configuration(tmp_path):
+    from goalvlm.evaluation.cli import build_parser, run_options
+    from goalvlm.evaluation.report import method_label
+
+    out = tmp_path / "cut"
+    args = ["--split", "val", "--episodes", "1", "--agents", "1", "--workers", "1", "--out", str(out),
+            "--step-budget", "4", "--quiet", "--trajectory-pictures", "0", "--max-subtasks", "2"]
+    assert eval_main(args) == 0
+    episode = json.loads(next((out / "episodes").glob("*.json")).read_text())
+    assert [s["position"] for s in episode["subtasks"]] == [0, 1]
+    options = run_options(build_parser().parse_args(args))
+    assert options["max_subtasks"] == 2 and method_label(options) == "goalvlm N=1 (first 2 subtasks)"
+    assert "max_subtasks" not in run_options(build_parser().parse_args(args[:-2]))  # old folders resume
+    assert eval_main(args[:-1] + ["3"]) == 2  # not mixed with a run of longer chains
+    with pytest.raises(SystemExit):
+        run_options(build_parser().parse_args(args[:-1] + ["0"]))
+
+
 def test_a_run_resumed_across_commits_names_every_revision_it_ran():
     assert run_revision([{"git_revision": "abc"}, {"git_revision": "abc"}]) == "abc"
     mixed = run_revision([{"git_revision": "abc"}, {"git_revision": "def"}, {"git_revision": "abc"}, {}])

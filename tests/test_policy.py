@@ -467,7 +467,7 @@ def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_
     assert all(held[:cfg.policy.approach_stall_steps]) and not held[-1]
     assert agent.gave_up_on(goal)
     # stuck 2 m from it: its own sightings are refused only where that is within the configured distance
-    assert agent._abandoned_here(goal.centroid_world) == (refuse_within_m == 2.5)
+    assert agent._refused_here(goal.centroid_world) == (refuse_within_m == 2.5)
 
 
 @pytest.mark.parametrize("refuse", [True, False])

@@ -56,7 +56,10 @@ class GoalConfig(_Section):
     # a jump of more than this between consecutive sorted depths of a mask splits it into surfaces, and
     # only the surface holding the median depth is the object (None: no split). An occluder or a neighbour
     # in front that covers more than the low percentile's share of the mask would otherwise pull the goal's
-    # nearest cell towards the agent, which then stops outside success range
+    # nearest cell towards the agent, which then stops outside success range (train-0002: a trash can's
+    # cells reached 0.4 m in front of it, STOP 1.2 m away). 0.2 on train 0-15: SR 0.784 -> 0.773, SPL 0.328
+    # -> 0.347, paired first differing subtasks +1 / -2, SPL sum +0.43; measured further only together with
+    # refuse_abandoned_within_m (see there). Not the default until a val re-measurement
     depth_gap_m: float | None = Field(None, gt=0.0)
     # the mask is eroded by this many pixels before projection (boundary pixels belong to the neighbours);
     # masks whose core would keep fewer than max(min pixels, a quarter of the mask) are projected whole
@@ -106,8 +109,10 @@ class FrontierConfig(_Section):
     min_size_cells: int = 10
     fill_pocket_max_cells: int = 20  # unexplored pockets up to this size are filled first
     # the agent's distance field that ranks frontiers is marched on blocks of this many cells a side (1: on
-    # the map's cells). Frontiers are re-extracted whenever the one an agent heads to gets explored -- most
-    # steps -- and the march is most of that cost; blocks of 2 cut it ~4x, for distances within a block
+    # the map's cells). Frontiers are re-extracted whenever the one an agent heads to gets explored (~0.6 per
+    # team step), and the march is most of that; 2 halves an extraction, distances within a block. The
+    # whole loop gained only 4 % agent steps/s (val-0004, alternated: 35.8 vs 34.6) and every trajectory
+    # changes: not the default
     distance_field_block_cells: int = Field(1, ge=1)
 
 
@@ -195,8 +200,11 @@ class PolicyConfig(_Section):
     # a goal this agent dropped for a stalled approach within this distance of it (m; None: never) is not
     # confirmed again by its own detections in the subtask: the next sighting re-confirmed it at once, the
     # agent pushed against the same unmapped obstacle next to it until the budget ran out, and a teammate
-    # holding the same goal waited, as the agent was nearer. Dropped from afar (a detour the plan found
-    # late), the goal is approached again when seen again
+    # holding the same goal waited, as the agent was nearer (train-0014). Dropped from afar (a detour the
+    # plan found late), the goal is approached again when seen again: refusing every dropped goal lost
+    # train-0000's first subtask. 2.0 with goal.depth_gap_m = 0.2 and frontiers.distance_field_block_cells = 2,
+    # train 0-15 / 16-31: SR 0.784 -> 0.784 / 0.773 -> 0.763, SPL 0.328 -> 0.381 / 0.330 -> 0.287, paired
+    # first differing subtasks +2 / -2, SPL sum -0.33 / +2 / -2, +0.20: no gain that holds at this sample size
     refuse_abandoned_within_m: float | None = Field(None, gt=0.0)
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped

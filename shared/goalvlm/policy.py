@@ -259,7 +259,7 @@ class NavigationAgent:
                                               self._goal_sight_blockers(obstacle),
                                               camera_height_m=obs.camera_height_m,
                                               walls_crossed_only=self.cfg.goal.wall_check_crossed_only)
-        if goal_obs is not None and goal_obs.accepted and self._abandoned_here(goal_obs.centroid_world):
+        if goal_obs is not None and goal_obs.accepted and self._refused_here(goal_obs.centroid_world):
             goal_obs = dataclasses.replace(goal_obs, rejected_reason=REJECT_ABANDONED)
         if best is not None:
             self.state.goal_detections += 1
@@ -754,7 +754,7 @@ class NavigationAgent:
         gx, gy = goal.centroid_world
         return any(math.hypot(gx - x, gy - y) <= radius for x, y in self._abandoned_goals)
 
-    def _abandoned_here(self, xy: tuple[float, float]) -> bool:
+    def _refused_here(self, xy: tuple[float, float]) -> bool:
         """A goal sighting where this agent, stuck near it, dropped a goal in this subtask
         (``PolicyConfig.refuse_abandoned_within_m``)."""
         radius = self.cfg.goal.same_place_radius_m

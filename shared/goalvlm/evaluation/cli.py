@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reasoner", default="prior", help="reasoner backend: prior | openai | transformers | http")
     p.add_argument("--config", default=None, help="YAML config file (environment overrides it)")
     p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: config, 500)")
+    p.add_argument("--max-subtasks", type=int, default=None,
+                   help="run only each episode's first N subtasks: more episodes' worth of subtasks played from "
+                        "the same start by both sides of an A/B comparison (1: every subtask is paired)")
     p.add_argument("--trajectory-pictures", type=int, default=3, help="episodes to draw on the map")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -61,7 +64,10 @@ def run_options(args: argparse.Namespace) -> dict[str, Any]:
     ``GOALVLM_*`` environment settings override the configuration in every worker, so they are part of it:
     recorded (only when there are any: a folder of a run without them resumes as before) and checked."""
     env = {k: v for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
-    return ({"env": env} if env else {}) | {
+    if args.max_subtasks is not None and args.max_subtasks < 1:
+        raise SystemExit(f"--max-subtasks must be at least 1, got {args.max_subtasks}")
+    chain = {"max_subtasks": args.max_subtasks} if args.max_subtasks is not None else {}  # old runs resume as before
+    return ({"env": env} if env else {}) | chain | {
         "split": args.split,
         "seed": args.seed,
         "agents": args.agents,

@@ -30,6 +30,8 @@ def method_label(options: dict[str, Any]) -> str:
             flags.append("no memory")
         if options.get("allocation", "greedy") != "greedy":
             flags.append(f"{options['allocation']} allocation")
+    if options.get("max_subtasks"):
+        flags.append(f"first {options['max_subtasks']} subtasks")
     # environment overrides change the method too: a run labelled as the default must be the default
     flags += [f"{k.removeprefix('GOALVLM_')}={v}" for k, v in options.get("env", {}).items()]
     text = f"{label} N={options.get('agents', 1)}"

@@ -8,6 +8,7 @@ team stands. Maps and the team's object memory persist across the subtasks of an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -204,6 +205,8 @@ def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool =
     t0 = time.perf_counter()
     episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"),
                                house=house)
+    if options.get("max_subtasks"):
+        episode = dataclasses.replace(episode, tasks=list(episode.tasks)[: int(options["max_subtasks"])])
     episode_id = episode_id_for(options, index)
     trace = EpisodeTrace() if draw_trajectory else None
     result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace, scene=next(iter(houses.values())))
