@@ -58,8 +58,10 @@ class GoalConfig(_Section):
     # in front that covers more than the low percentile's share of the mask would otherwise pull the goal's
     # nearest cell towards the agent, which then stops outside success range (train-0002: a trash can's
     # cells reached 0.4 m in front of it, STOP 1.2 m away). 0.2 on train 0-15: SR 0.784 -> 0.773, SPL 0.328
-    # -> 0.347, paired first differing subtasks +1 / -2, SPL sum +0.43; measured further only together with
-    # refuse_abandoned_within_m (see there). Not the default until a val re-measurement
+    # -> 0.347, paired first differing subtasks +1 / -2, SPL sum +0.43. With refuse_abandoned_within_m = 2 on
+    # the first subtasks of train 32-127 (--max-subtasks 1, all paired): successes +2 / -5, SR 0.708 -> 0.677,
+    # SPL 0.290 -> 0.290; two of the five losses are mirrors, whose depth is the reflected room: the split
+    # keeps one reflected surface. Not the default
     depth_gap_m: float | None = Field(None, gt=0.0)
     # the mask is eroded by this many pixels before projection (boundary pixels belong to the neighbours);
     # masks whose core would keep fewer than max(min pixels, a quarter of the mask) are projected whole
@@ -204,7 +206,8 @@ class PolicyConfig(_Section):
     # plan found late), the goal is approached again when seen again: refusing every dropped goal lost
     # train-0000's first subtask. 2.0 with goal.depth_gap_m = 0.2 and frontiers.distance_field_block_cells = 2,
     # train 0-15 / 16-31: SR 0.784 -> 0.784 / 0.773 -> 0.763, SPL 0.328 -> 0.381 / 0.330 -> 0.287, paired
-    # first differing subtasks +2 / -2, SPL sum -0.33 / +2 / -2, +0.20: no gain that holds at this sample size
+    # first differing subtasks +2 / -2, SPL sum -0.33 / +2 / -2, +0.20; with goal.depth_gap_m only, on the
+    # first subtasks of train 32-127: +2 / -5 (see there). Not the default
     refuse_abandoned_within_m: float | None = Field(None, gt=0.0)
     close_range_m: float = 3.0  # once the map has no frontier, cover the cells not yet seen from this close
     blacklist_radius_m: float = 0.75  # frontiers whose waypoint is this close to a reached/abandoned one are skipped
