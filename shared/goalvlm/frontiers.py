@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from goalvlm.config import FrontierConfig
-from goalvlm.planning import _check_cell, _check_grid, disk_kernel, geodesic_distance
+from goalvlm.planning import _check_cell, _check_grid, _clip_window, disk_kernel, geodesic_distance
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -169,8 +169,7 @@ def _agent_distance_field(traversable: np.ndarray, source: np.ndarray, window: t
     if block == 1:
         return geodesic_distance(traversable, source, window=window)
     h, w = traversable.shape
-    r0, r1 = max(window[0], 0), min(window[1], h)
-    c0, c1 = max(window[2], 0), min(window[3], w)
+    r0, r1, c0, c1 = _clip_window(window, traversable.shape)
     nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
 
     def blocks(grid: np.ndarray) -> np.ndarray:

@@ -750,15 +750,17 @@ class NavigationAgent:
 
     def gave_up_on(self, goal: ConfirmedGoal) -> bool:
         """Whether this agent dropped ``goal`` (or one in the same place) in this subtask for getting no closer."""
-        radius = self.cfg.goal.same_place_radius_m
-        gx, gy = goal.centroid_world
-        return any(math.hypot(gx - x, gy - y) <= radius for x, y in self._abandoned_goals)
+        return self._in_place_of(goal.centroid_world, self._abandoned_goals)
 
     def _refused_here(self, xy: tuple[float, float]) -> bool:
         """A goal sighting where this agent, stuck near it, dropped a goal in this subtask
         (``PolicyConfig.refuse_abandoned_within_m``)."""
+        return self._in_place_of(xy, self._refused_goals)
+
+    def _in_place_of(self, xy: tuple[float, float], places: list[tuple[float, float]]) -> bool:
+        """Whether ``xy`` lands in the same place (``GoalConfig.same_place_radius_m``) as one of ``places``."""
         radius = self.cfg.goal.same_place_radius_m
-        return any(math.hypot(xy[0] - x, xy[1] - y) <= radius for x, y in self._refused_goals)
+        return any(math.hypot(xy[0] - x, xy[1] - y) <= radius for x, y in places)
 
     def _forget_bump_marks(self) -> bool:
         """Clear the controller's collision marks; False when there were none to clear."""
