@@ -209,3 +209,30 @@ def test_prior_normalisation_keeps_small_spreads_small(cfg, intr, frame):
     prior_ucb = cfg.value_map.prior_mean + cfg.value_map.ucb_beta * math.sqrt(cfg.value_map.prior_variance)
     assert scores[1] == pytest.approx(1.0) and 0.0 < scores[0] < 1.0
     assert scores[0] == pytest.approx(prior.raw_scores(cells)[0] / prior_ucb)
+
+
+def test_mean_statistic_scores_what_was_seen_not_how_much_is_unseen(cfg, intr, frame):
+    # a frontier half in a goal-like room that was seen, and one at the edge of a room seen as unlikely:
+    # UCB prefers whichever disc holds more unseen cells, the mean statistic the goal-like room
+    mean_cfg = cfg.model_copy(update={"value_map": cfg.value_map.model_copy(update={"score_statistic": "mean"})})
+    vmap = ValueMap(mean_cfg, frame)
+    depth = np.full((intr.height, intr.width), 3.0, np.float32)
+    for _ in range(3):
+        vmap.update(0.9, depth, (0.0, 0.0, 0.0), intr)
+        vmap.update(0.1, depth, (0.0, 0.0, math.pi), intr)
+    likely = frame.world_to_cell(2.0, 0.0)
+    unlikely = frame.world_to_cell(-2.0, 0.0)
+    nothing_seen = frame.world_to_cell(0.0, 8.0)
+    raw = vmap.raw_scores([likely, unlikely, nothing_seen])
+    assert raw[0] > 0.8 and raw[1] < 0.2
+    assert raw[2] == pytest.approx(cfg.value_map.prior_mean)  # nothing seen there: the prior, not NaN
+    # the UCB of the same map ranks the two seen places the same way but the unseen one first
+    ucb = ValueMap(cfg, frame)
+    ucb.mean[:], ucb.variance[:] = vmap.mean, vmap.variance
+    assert np.argmax(ucb.raw_scores([likely, unlikely, nothing_seen])) == 2
+    assert np.argmax(raw) == 0
+    np.testing.assert_allclose(vmap.score_points([likely, unlikely]), [1.0, 0.0])
+    prior_norm = ValueMap(mean_cfg.model_copy(update={"value_map": mean_cfg.value_map.model_copy(
+        update={"score_normalisation": "prior"})}), frame)
+    prior_norm.mean[:], prior_norm.variance[:] = vmap.mean, vmap.variance
+    np.testing.assert_allclose(prior_norm.score_points([likely, unlikely]), raw[:2], rtol=1e-6)

@@ -104,6 +104,11 @@ class ValueMapConfig(_Section):
     # "prior" against "minmax", train 0-15 / 16-31: SR 0.784 -> 0.804 / 0.773 -> 0.711, SPL 0.328 -> 0.348 /
     # 0.330 -> 0.282 (paired first differing subtasks +3/-1, SPL sum +0.03 / +2/-2, +0.57): no gain that holds
     score_normalisation: Literal["minmax", "prior"] = "minmax"
+    # what a frontier is scored by: "ucb" (the paper: mu + beta sigma, median within score_radius_m) or "mean"
+    # (the median posterior mean of the cells there the team has seen, the prior mean where none: how goal-like
+    # the place the frontier opens from looked). A frontier is the edge of the unseen by definition, so the UCB
+    # bonus there mostly counts how many of the disc's cells are still unseen; "mean" keeps only what was seen
+    score_statistic: Literal["ucb", "mean"] = "ucb"
 
 
 class FrontierConfig(_Section):

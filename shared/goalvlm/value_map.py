@@ -180,7 +180,9 @@ class ValueMap:
         return self.mean + np.float32(self.cfg.value_map.ucb_beta) * np.sqrt(self.variance)
 
     def raw_scores(self, cells: list[tuple[int, int]] | np.ndarray) -> np.ndarray:
-        """Median UCB within ``score_radius_m`` of each candidate cell (cells off the map are ignored)."""
+        """Median UCB within ``score_radius_m`` of each candidate cell (cells off the map are ignored); with
+        ``ValueMapConfig.score_statistic == "mean"`` the median posterior mean of the seen cells there (the
+        prior mean where none was seen)."""
         pts = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
         if pts.size == 0:
             return np.zeros(0, dtype=np.float64)
@@ -192,19 +194,28 @@ class ValueMap:
         inside = self.frame.in_bounds(rows, cols)
         rows_c = np.clip(rows, 0, self.frame.size_cells - 1)
         cols_c = np.clip(cols, 0, self.frame.size_cells - 1)
-        beta = self.cfg.value_map.ucb_beta
-        values = self.mean[rows_c, cols_c] + beta * np.sqrt(self.variance[rows_c, cols_c])
+        vcfg = self.cfg.value_map
+        if vcfg.score_statistic == "mean":
+            # a cell is seen once any observation shrank its variance below the prior's
+            seen = inside & (self.variance[rows_c, cols_c] < np.float32(vcfg.prior_variance))
+            values = np.where(seen, self.mean[rows_c, cols_c], np.nan)
+            none_seen = ~seen.any(axis=1)
+            values[none_seen, 0] = vcfg.prior_mean
+            return np.nanmedian(values, axis=1).astype(np.float64)
+        values = self.mean[rows_c, cols_c] + vcfg.ucb_beta * np.sqrt(self.variance[rows_c, cols_c])
         values = np.where(inside, values, np.nan)
         return np.nanmedian(values, axis=1).astype(np.float64)
 
     def score_points(self, cells: list[tuple[int, int]] | np.ndarray) -> np.ndarray:
-        """Median UCB around each candidate on ``[0, 1]``: min-max over the candidates (equal raw scores,
+        """``raw_scores`` of each candidate on ``[0, 1]``: min-max over the candidates (equal raw scores,
         including a single candidate, give 1 for every candidate: no preference), or divided by the prior's
-        UCB (``ValueMapConfig.score_normalisation``)."""
+        UCB (``ValueMapConfig.score_normalisation``; the "mean" statistic is on [0, 1] already)."""
         raw = self.raw_scores(cells)
         if raw.size == 0:
             return raw
         vcfg = self.cfg.value_map
+        if vcfg.score_normalisation == "prior" and vcfg.score_statistic == "mean":
+            return np.clip(raw, 0.0, 1.0)  # a posterior mean of confidences is on [0, 1] already
         if vcfg.score_normalisation == "prior":
             prior_ucb = vcfg.prior_mean + vcfg.ucb_beta * math.sqrt(vcfg.prior_variance)
             return np.clip(raw / prior_ucb, 0.0, 1.0)
