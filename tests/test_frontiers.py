@@ -2,9 +2,18 @@ import math
 
 import numpy as np
 import pytest
-from goalvlm.config import FrontierConfig
-from goalvlm.frontiers import Frontier, extract_frontiers, fill_small_pockets, nearest_frontier, random_frontier
+from goalvlm.config import FrontierConfig, GoalVLMConfig
+from goalvlm.frontiers import (
+    Frontier,
+    extract_frontiers,
+    fill_small_pockets,
+    keep_candidates,
+    nearest_frontier,
+    random_frontier,
+)
+from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE
 from goalvlm.planning import geodesic_distance, traversable_map
+from goalvlm.policy import NavigationAgent
 
 CFG = FrontierConfig()  # K = 4, min size 10, pockets up to 20 cells filled
 
@@ -210,3 +219,39 @@ def test_nothing_explored_and_bad_input():
         extract_frontiers(obstacle, np.ones((20, 20), bool), (30, 3), CFG)
     with pytest.raises(ValueError):
         extract_frontiers(obstacle, np.ones((20, 20), bool), (3, 3), CFG, max_candidates=-1)
+
+
+def test_dropping_frontiers_before_the_cut_keeps_the_nearest_among_the_candidates():
+    obstacle, explored, agent = blocks_map()
+    everything = extract_frontiers(obstacle, explored, agent, CFG, max_candidates=0)
+    near = min(everything, key=lambda f: f.distance_m)
+    # a blacklist drops the top-ranked frontier: slicing the rest to K would lose the (lowest-ranked) nearest
+    rest = everything[1:]
+    assert near not in rest[: CFG.max_candidates]
+    kept = keep_candidates(rest, CFG.max_candidates)
+    assert len(kept) == CFG.max_candidates
+    assert near in kept and kept[: CFG.max_candidates - 1] == rest[: CFG.max_candidates - 1]
+    assert keep_candidates(rest, 0) == rest and keep_candidates(rest[:2], 4) == rest[:2]
+    with pytest.raises(ValueError):
+        keep_candidates(rest, -1)
+
+
+def test_the_agent_offers_the_nearest_frontier_after_blacklisting_the_best_ranked():
+    obstacle, explored, agent = blocks_map()
+    cfg = GoalVLMConfig()
+    cfg.mapping.map_size_cells = 200
+    cfg.policy.name = "nearest-frontier"
+    nav = NavigationAgent(cfg)
+    x, y = nav.frame.cell_to_world(*agent)
+    nav._pose = (float(x), float(y), 0.0)
+    fused = np.zeros((NUM_BASE_CHANNELS, 200, 200), np.float32)
+    fused[OBSTACLE], fused[EXPLORED] = obstacle, explored
+    first = nav.propose(fused)
+    best_ranked = first.frontiers[0]
+    assert best_ranked.size == 120
+    nav._blacklist.append(best_ranked.waypoint)
+    again = nav.propose(fused)
+    assert len(again.frontiers) == cfg.frontiers.max_candidates
+    assert all(f.waypoint != best_ranked.waypoint for f in again.frontiers)
+    chosen = again.frontiers[int(np.argmax(again.utilities))]
+    assert chosen.size == 24  # the small frontier next to the agent: Yamauchi's pick, still on offer

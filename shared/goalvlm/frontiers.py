@@ -18,6 +18,7 @@ Unreachable regions are dropped unless asked for.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -149,16 +150,29 @@ def extract_frontiers(
 
     # deterministic: priority, then distance, then position
     ranked = sorted(regions, key=lambda g: (-g[5], g[4], g[3]))
-    if limit and len(ranked) > limit:
-        nearest = min(ranked, key=lambda g: (g[4], -g[1], g[3]))
-        chosen = ranked[:limit]
-        if math.isfinite(nearest[4]) and not any(g is nearest for g in chosen):
-            chosen = ranked[: limit - 1] + [nearest]
-        ranked = chosen
-    return [
+    everything = [
         Frontier(frontier_id=k, cells=g[0], size=g[1], centroid=g[2], waypoint=g[3], distance_m=g[4], priority=g[5])
         for k, g in enumerate(ranked)
     ]
+    kept = keep_candidates(everything, limit)
+    if len(kept) == len(everything):
+        return kept
+    return [dataclasses.replace(f, frontier_id=k) for k, f in enumerate(kept)]
+
+
+def keep_candidates(ranked: list[Frontier], limit: int) -> list[Frontier]:
+    """The K candidates out of frontiers ranked by priority: the first ``limit``, the last of them traded for
+    the nearest reachable frontier where that is not among them (0: all). Callers that drop frontiers
+    (a blacklist) must drop them *before* this cut, or the nearest can fall out with the dropped ones."""
+    if limit < 0:
+        raise ValueError(f"max_candidates must be >= 0, got {limit}")
+    if not limit or len(ranked) <= limit:
+        return list(ranked)
+    chosen = ranked[:limit]
+    nearest = min(ranked, key=lambda f: (f.distance_m, -f.size, f.waypoint))
+    if nearest.reachable and not any(f is nearest for f in chosen):
+        chosen = ranked[: limit - 1] + [nearest]
+    return chosen
 
 
 def _agent_distance_field(traversable: np.ndarray, source: np.ndarray, window: tuple[int, int, int, int],
@@ -231,6 +245,7 @@ __all__ = [
     "extract_frontiers",
     "fill_small_pockets",
     "frontier_mask",
+    "keep_candidates",
     "nearest_frontier",
     "random_frontier",
 ]

@@ -31,7 +31,7 @@ import numpy as np
 from goalvlm.actions import Action
 from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
-from goalvlm.frontiers import Frontier, extract_frontiers
+from goalvlm.frontiers import Frontier, extract_frontiers, keep_candidates
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
 from goalvlm.language import head_noun, is_description
@@ -518,13 +518,13 @@ class NavigationAgent:
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
         frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
                                       max_candidates=0)
-        frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][:limit]
+        frontiers = keep_candidates([f for f in frontiers if not self._blacklisted(f.waypoint)], limit)
         if not frontiers and self._team_close_seen is not None:
             # the map has no frontier left but the goal was not found: cover what was only seen from afar
             close = self._team_close_seen & explored
             frontiers = extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav, None, self.res,
                                           max_candidates=0)
-            frontiers = [f for f in frontiers if not self._blacklisted(f.waypoint)][:limit]
+            frontiers = keep_candidates([f for f in frontiers if not self._blacklisted(f.waypoint)], limit)
         return frontiers
 
     def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
