@@ -236,22 +236,39 @@ def test_dropping_frontiers_before_the_cut_keeps_the_nearest_among_the_candidate
         keep_candidates(rest, -1)
 
 
-def test_the_agent_offers_the_nearest_frontier_after_blacklisting_the_best_ranked():
+def blocks_agent(policy: str, keep_nearest: bool = False) -> tuple[NavigationAgent, np.ndarray]:
     obstacle, explored, agent = blocks_map()
     cfg = GoalVLMConfig()
     cfg.mapping.map_size_cells = 200
-    cfg.policy.name = "nearest-frontier"
+    cfg.policy.name = policy
+    cfg.frontiers.keep_nearest_candidate = keep_nearest
     nav = NavigationAgent(cfg)
     x, y = nav.frame.cell_to_world(*agent)
     nav._pose = (float(x), float(y), 0.0)
     fused = np.zeros((NUM_BASE_CHANNELS, 200, 200), np.float32)
     fused[OBSTACLE], fused[EXPLORED] = obstacle, explored
+    return nav, fused
+
+
+def test_nearest_frontier_policy_chooses_among_every_frontier_and_skips_the_blacklisted():
+    nav, fused = blocks_agent("nearest-frontier")
     first = nav.propose(fused)
+    assert len(first.frontiers) == 6  # no K cut: the small near one ranks last by priority
+    assert first.frontiers[int(np.argmax(first.utilities))].size == 24
     best_ranked = first.frontiers[0]
     assert best_ranked.size == 120
     nav._blacklist.append(best_ranked.waypoint)
     again = nav.propose(fused)
-    assert len(again.frontiers) == cfg.frontiers.max_candidates
+    assert len(again.frontiers) == 5
     assert all(f.waypoint != best_ranked.waypoint for f in again.frontiers)
-    chosen = again.frontiers[int(np.argmax(again.utilities))]
-    assert chosen.size == 24  # the small frontier next to the agent: Yamauchi's pick, still on offer
+    assert again.frontiers[int(np.argmax(again.utilities))].size == 24
+
+
+@pytest.mark.parametrize("keep_nearest", [False, True])
+def test_goalvlm_offers_k_candidates_cut_after_the_blacklist(keep_nearest):
+    nav, fused = blocks_agent("goalvlm", keep_nearest)
+    nav._blacklist.append(nav.propose(fused).frontiers[0].waypoint)
+    offered = nav.propose(fused).frontiers
+    assert len(offered) == nav.cfg.frontiers.max_candidates
+    assert all(f.size == 120 for f in offered[:-1])
+    assert (offered[-1].size == 24) == keep_nearest  # the small nearest one only where asked for

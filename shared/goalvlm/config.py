@@ -113,6 +113,11 @@ class ValueMapConfig(_Section):
 
 class FrontierConfig(_Section):
     max_candidates: int = 4  # K
+    # whether the goalvlm policy's K candidates trade their last for the nearest reachable frontier when that
+    # is not among the K by priority (extract_frontiers always does; nearest-frontier sees every frontier).
+    # True against False, train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.698, SPL 0.290 -> 0.280,
+    # first divergences (46) +5/-6 successes, SPL sum -0.90: not the default
+    keep_nearest_candidate: bool = False
     min_size_cells: int = 10
     fill_pocket_max_cells: int = 20  # unexplored pockets up to this size are filled first
     # the agent's distance field that ranks frontiers is marched on blocks of this many cells a side (1: on

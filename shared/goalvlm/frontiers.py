@@ -160,15 +160,18 @@ def extract_frontiers(
     return [dataclasses.replace(f, frontier_id=k) for k, f in enumerate(kept)]
 
 
-def keep_candidates(ranked: list[Frontier], limit: int) -> list[Frontier]:
-    """The K candidates out of frontiers ranked by priority: the first ``limit``, the last of them traded for
-    the nearest reachable frontier where that is not among them (0: all). Callers that drop frontiers
-    (a blacklist) must drop them *before* this cut, or the nearest can fall out with the dropped ones."""
+def keep_candidates(ranked: list[Frontier], limit: int, keep_nearest: bool = True) -> list[Frontier]:
+    """The K candidates out of frontiers ranked by priority: the first ``limit`` (0: all), and with
+    ``keep_nearest`` the last of them traded for the nearest reachable frontier where that is not among them.
+    Callers that drop frontiers (a blacklist) must drop them *before* this cut: cutting first hands out fewer
+    than K, and the nearest can fall out with the dropped ones."""
     if limit < 0:
         raise ValueError(f"max_candidates must be >= 0, got {limit}")
     if not limit or len(ranked) <= limit:
         return list(ranked)
     chosen = ranked[:limit]
+    if not keep_nearest:
+        return chosen
     nearest = min(ranked, key=lambda f: (f.distance_m, -f.size, f.waypoint))
     if nearest.reachable and not any(f is nearest for f in chosen):
         chosen = ranked[: limit - 1] + [nearest]

@@ -514,18 +514,26 @@ class NavigationAgent:
         trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
-        limit = self.cfg.frontiers.max_candidates
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
-        frontiers = extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None, self.res,
-                                      max_candidates=0)
-        frontiers = keep_candidates([f for f in frontiers if not self._blacklisted(f.waypoint)], limit)
+        frontiers = self._offered(extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None,
+                                                    self.res, max_candidates=0))
         if not frontiers and self._team_close_seen is not None:
             # the map has no frontier left but the goal was not found: cover what was only seen from afar
             close = self._team_close_seen & explored
-            frontiers = extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav, None, self.res,
-                                          max_candidates=0)
-            frontiers = keep_candidates([f for f in frontiers if not self._blacklisted(f.waypoint)], limit)
+            frontiers = self._offered(extract_frontiers(obstacle, close, agent_cell, self.cfg.frontiers, trav,
+                                                        None, self.res, max_candidates=0))
         return frontiers
+
+    def _offered(self, ranked: list[Frontier]) -> list[Frontier]:
+        """The frontiers this policy chooses among, out of all of them ranked by priority. The blacklist is
+        dropped before the K cut (cutting first would hand out fewer than K, and could drop the nearest).
+        Nearest frontier (Yamauchi) chooses among every frontier: a K cut by priority would make it "the
+        nearest of the big ones"."""
+        ranked = [f for f in ranked if not self._blacklisted(f.waypoint)]
+        if self.cfg.policy.name == "nearest-frontier":
+            return ranked
+        fc = self.cfg.frontiers
+        return keep_candidates(ranked, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
 
     def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
