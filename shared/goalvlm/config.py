@@ -197,7 +197,11 @@ class PolicyConfig(_Section):
     inspect_skip_radius_m: float = Field(1.5, gt=0.0)
     landmark_radius_m: float = 2.5  # landmarks this close to a frontier describe it to the reasoner
     # path-distance term blended into U (not in the paper, which has none): U' = (1-d) U + d (1 - dist/max dist)
-    distance_weight: float = 0.6  # train-8: 0.3 -> SR 0.689 / SPL 0.240, 0.6 -> 0.756 / 0.320, 0.8 -> 0.778 / 0.236
+    # train-8: 0.3 -> SR 0.689 / SPL 0.240, 0.6 -> 0.756 / 0.320, 0.8 -> 0.778 / 0.236. 0.8 against 0.6 on train
+    # 32-127 first subtasks (96, N=2): SR 0.708 -> 0.781, SPL 0.290 -> 0.310 (+11/-4 successes, SPL sum +1.96),
+    # but whole chains got worse, train 0-15 / 16-31: SR 0.784 -> 0.742 / 0.773 -> 0.742, SPL 0.328 -> 0.307 /
+    # 0.330 -> 0.290 (first differing subtasks +1/-2, -0.52 / +4/-2, +0.76): not adopted
+    distance_weight: float = 0.6
     # the distance term's unit: None divides by the farthest candidate's distance, a number (m) by itself
     # (a detour then costs the same whatever else is on offer). 5 m against None -- train 0-15 / 16-31: SPL
     # 0.328 -> 0.367 / 0.330 -> 0.328, SR 0.784 -> 0.784 / 0.773 -> 0.753, paired first differing subtasks
