@@ -112,7 +112,10 @@ class ValueMapConfig(_Section):
 
 
 class FrontierConfig(_Section):
-    max_candidates: int = 4  # K
+    # K. 0 (every frontier) against 4, train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.688, SPL 0.290 ->
+    # 0.279 (first differing subtasks +9/-11, SPL sum -1.01); nearest frontier over every frontier is at 0.771 /
+    # 0.300 there: the more the utility chooses among, the further it falls behind distance alone
+    max_candidates: int = 4
     # whether the goalvlm policy's K candidates trade their last for the nearest reachable frontier when that
     # is not among the K by priority (extract_frontiers always does; nearest-frontier sees every frontier).
     # True against False, train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.698, SPL 0.290 -> 0.280,
