@@ -104,7 +104,7 @@ def test_compare_prints_one_row_per_run_and_rejects_missing(run_dir, tmp_path):
 
 
 def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_path):
-    from goalvlm.evaluation.report import first_divergences, paired_table
+    from goalvlm.evaluation.report import chain_differences, first_divergences, paired_table
     from goalvlm.evaluation.store import RunStore
 
     def sub(pos, success, spl, steps, agent_paths=(3.0, 1.0)):
@@ -129,5 +129,14 @@ def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_pat
     assert [(d["episode_id"], d["position"]) for d in diffs] == [("e0", 1), ("e1", 0), ("e4", 0)]
     table = paired_table(tmp_path / "a", tmp_path / "b")
     assert "3 subtasks, successes +1 / -1, summed SPL change -0.10" in table
+    # whole chains: the 7 subtasks both runs hold (e3 is only in one), position by position
+    chains = chain_differences(tmp_path / "a", tmp_path / "b")
+    assert (chains["episodes"], chains["subtasks"]) == (4, 7)
+    assert chains["SR"] == pytest.approx((-1 + 1 - 1 + 0 + 0 - 1) / 7)
+    assert chains["SPL"] == pytest.approx((-0.4 + 0.3 - 0.2 - 0.6) / 7)
+    low, high = chains["SPL_ci95"]
+    assert low <= chains["SPL"] <= high and low < high
+    assert "Whole chains" in table and f"SPL {chains['SPL']:+.3f}" in table
+    assert chain_differences(tmp_path / "a", tmp_path / "a")["SPL_ci95"] == (0.0, 0.0)
     with pytest.raises(ValueError, match="no episodes"):
         first_divergences(tmp_path / "a", tmp_path / "missing")

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
-from goalvlm.metrics import DTG_BANDS, EpisodeResult, aggregate
+from goalvlm.metrics import DTG_BANDS, EpisodeResult, aggregate, bootstrap_ci
 
 SUBTASK_COLUMNS = [
     "episode_id", "position", "category", "kind", "goal_text", "success", "spl", "dtg", "geodesic_start",
@@ -253,14 +253,42 @@ def first_divergences(base: Path, other: Path) -> list[dict[str, Any]]:
     return out
 
 
+def chain_differences(base: Path, other: Path) -> dict[str, Any] | None:
+    """``other`` minus ``base`` over the subtasks both runs hold (same episode, same position): SR and SPL
+    differences with a 95 % cluster bootstrap over episodes. Whole chains, so later subtasks differ partly by
+    chance (see ``first_divergences``); the interval says whether the gap between the two runs' totals is
+    more than the episodes' spread. ``None`` when the runs share no subtask."""
+    a, b = _subtask_outcomes(base), _subtask_outcomes(other)
+    d_success, d_spl, episodes = [], [], []
+    for episode in sorted(set(a) & set(b)):
+        by_position = {s["position"]: s for s in b[episode]}
+        for sa in a[episode]:
+            sb = by_position.get(sa["position"])
+            if sb is not None:
+                d_success.append(float(sb["success"]) - float(sa["success"]))
+                d_spl.append(float(sb["spl"]) - float(sa["spl"]))
+                episodes.append(episode)
+    if not episodes:
+        return None
+    return {"episodes": len(set(episodes)), "subtasks": len(episodes),
+            "SR": sum(d_success) / len(episodes), "SR_ci95": bootstrap_ci(d_success, groups=episodes),
+            "SPL": sum(d_spl) / len(episodes), "SPL_ci95": bootstrap_ci(d_spl, groups=episodes)}
+
+
 def paired_table(base: Path, other: Path) -> str:
     diffs = first_divergences(base, other)
+    chains = chain_differences(base, other)
     gained = sum(d["other"]["success"] and not d["base"]["success"] for d in diffs)
     lost = sum(d["base"]["success"] and not d["other"]["success"] for d in diffs)
     d_spl = sum(d["other"]["spl"] - d["base"]["spl"] for d in diffs)
     lines = [f"First divergence per episode, {base} -> {other}: {len(diffs)} subtasks, successes "
              f"+{gained} / -{lost}, summed SPL change {d_spl:+.2f}", "",
              "| episode | subtask | goal | l (m) | success | SPL | steps |", "|---|---|---|---|---|---|---|"]
+    if chains is not None:
+        lines[1:1] = ["", f"Whole chains, {other} minus {base}, {chains['subtasks']} subtasks of {chains['episodes']} "
+                          f"episodes (95 % bootstrap over episodes): SR {chains['SR']:+.3f} "
+                          f"[{chains['SR_ci95'][0]:+.3f}, {chains['SR_ci95'][1]:+.3f}], SPL {chains['SPL']:+.3f} "
+                          f"[{chains['SPL_ci95'][0]:+.3f}, {chains['SPL_ci95'][1]:+.3f}]"]
     for d in diffs:
         x, y = d["base"], d["other"]
         lines.append(f"| {d['episode_id']} | {d['position']} | {d['goal_text']} | {_fmt(d['geodesic_start'], 1)} | "
