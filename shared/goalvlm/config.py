@@ -107,7 +107,11 @@ class ValueMapConfig(_Section):
     # what a frontier is scored by: "ucb" (the paper: mu + beta sigma, median within score_radius_m) or "mean"
     # (the median posterior mean of the cells there the team has seen, the prior mean where none: how goal-like
     # the place the frontier opens from looked). A frontier is the edge of the unseen by definition, so the UCB
-    # bonus there mostly counts how many of the disc's cells are still unseen; "mean" keeps only what was seen
+    # bonus there mostly counts how many of the disc's cells are still unseen; "mean" keeps only what was seen.
+    # "mean" against "ucb", train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.771, SPL 0.290 -> 0.308 (first
+    # differing subtasks +10/-4, SPL sum +1.77; against nearest frontier +8/-8, +0.75) -- the first utility
+    # change that matches distance alone there. Not the default yet: whole chains on train and the val
+    # ablation rows are still to be measured with it (see README, results)
     score_statistic: Literal["ucb", "mean"] = "ucb"
 
 
