@@ -197,6 +197,23 @@ def test_the_watchdog_holds_when_commands_stop(tmp_path):
         rig.close()
 
 
+def test_the_watchdog_counts_silence_from_the_end_of_a_long_action_not_its_start(tmp_path):
+    # a 0.25 m step at the 0.5 m/s speed limit takes over 0.5 s: longer than this watchdog. The planner sends
+    # its next command only after the result, so a hold right after every such step would be spurious
+    rig = Rig(tmp_path, watchdog_s=0.3)
+    try:
+        rig.fly()
+        started = time.monotonic()
+        assert rig.send(action=Action.FORWARD).status == "reached"
+        done = time.monotonic()
+        assert done - started > 0.3
+        events = rig.event_kinds(4.0, want=lambda e: e.payload.get("fault") == "command_watchdog")
+        assert events and events[-1][1].get("fault") == "command_watchdog"
+        assert time.monotonic() - done > 0.2  # ~0.3 s of silence after the result, not one control tick
+    finally:
+        rig.close()
+
+
 def test_a_silent_autopilot_is_detected_and_reported(rig):
     rig.fly()
     rig.sim.silence()

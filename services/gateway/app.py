@@ -265,6 +265,9 @@ class Gateway:
     def _finish(self, outcome: str, reason: str) -> None:
         active, self._active = self._active, None
         if active is not None:
+            # the planner sends its next command only after this result: the silence the watchdog measures
+            # starts here, or an action that took longer than watchdog_s would be followed by a spurious hold
+            self.command_watchdog.feed(time.monotonic())
             self._result(active.command, outcome, reason, active.tracker.started_at)
             if active.kind == "land" and outcome == "reached":
                 self._holding = False
