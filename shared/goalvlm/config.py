@@ -111,9 +111,9 @@ class ValueMapConfig(_Section):
     # "mean" against "ucb", train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.771, SPL 0.290 -> 0.308 (first
     # differing subtasks +10/-4, SPL sum +1.77; against nearest frontier +8/-8, +0.75) -- the first utility
     # change that matches distance alone there; whole chains, train 0-15: SR 0.784 -> 0.825, SPL 0.328 -> 0.378
-    # (SPL +0.051 [-0.005, +0.113]; 16-31 not run); val 50 (reported, not tuned on): SR 0.766 -> 0.742, SPL 0.301 ->
-    # 0.294 (whole chains SPL -0.008 [-0.034, +0.018]; first differing subtasks +5/-5, SPL sum -1.42): not
-    # the default
+    # (SPL +0.051 [-0.005, +0.113]), 16-31: 0.773 -> 0.732, 0.330 -> 0.320; val 50 (reported, not tuned on):
+    # SR 0.766 -> 0.742, SPL 0.301 -> 0.294 (whole chains SPL -0.008 [-0.034, +0.018]; first differing
+    # subtasks +5/-5, SPL sum -1.42): not the default
     score_statistic: Literal["ucb", "mean"] = "ucb"
 
 
