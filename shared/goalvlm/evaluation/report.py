@@ -282,13 +282,13 @@ def paired_table(base: Path, other: Path) -> str:
     lost = sum(d["base"]["success"] and not d["other"]["success"] for d in diffs)
     d_spl = sum(d["other"]["spl"] - d["base"]["spl"] for d in diffs)
     lines = [f"First divergence per episode, {base} -> {other}: {len(diffs)} subtasks, successes "
-             f"+{gained} / -{lost}, summed SPL change {d_spl:+.2f}", "",
-             "| episode | subtask | goal | l (m) | success | SPL | steps |", "|---|---|---|---|---|---|---|"]
+             f"+{gained} / -{lost}, summed SPL change {d_spl:+.2f}", ""]
     if chains is not None:
-        lines[1:1] = ["", f"Whole chains, {other} minus {base}, {chains['subtasks']} subtasks of {chains['episodes']} "
-                          f"episodes (95 % bootstrap over episodes): SR {chains['SR']:+.3f} "
-                          f"[{chains['SR_ci95'][0]:+.3f}, {chains['SR_ci95'][1]:+.3f}], SPL {chains['SPL']:+.3f} "
-                          f"[{chains['SPL_ci95'][0]:+.3f}, {chains['SPL_ci95'][1]:+.3f}]"]
+        lines += [f"Whole chains, {other} minus {base}, {chains['subtasks']} subtasks of {chains['episodes']} "
+                  f"episodes (95 % bootstrap over episodes): SR {chains['SR']:+.3f} "
+                  f"[{chains['SR_ci95'][0]:+.3f}, {chains['SR_ci95'][1]:+.3f}], SPL {chains['SPL']:+.3f} "
+                  f"[{chains['SPL_ci95'][0]:+.3f}, {chains['SPL_ci95'][1]:+.3f}]", ""]
+    lines += ["| episode | subtask | goal | l (m) | success | SPL | steps |", "|---|---|---|---|---|---|---|"]
     for d in diffs:
         x, y = d["base"], d["other"]
         lines.append(f"| {d['episode_id']} | {d['position']} | {d['goal_text']} | {_fmt(d['geodesic_start'], 1)} | "
