@@ -217,6 +217,11 @@ class PolicyConfig(_Section):
     # +2/-2 successes, SPL sum +0.33 / +3/-3, +0.43; val 50 (reported, not tuned on): SR 0.766 -> 0.749,
     # SPL 0.301 -> 0.301. Not the default: no gain that holds, and every ablation was measured with None.
     distance_scale_m: float | None = Field(None, gt=0)
+    # semantics move the frontier choice only when they are decisive: when the reasoner scores its best
+    # candidate at least this many times the median of the K; otherwise the agent takes the nearest of every
+    # frontier, as Yamauchi's rule (the nearest-frontier policy) would. None: the utility always decides.
+    # With the prior reasoner a ratio r is a z gap of T ln r over the median (T = 0.1): 3 ~ 0.11.
+    semantic_gate_ratio: float | None = Field(None, gt=1.0)
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it

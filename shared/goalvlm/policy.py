@@ -95,6 +95,7 @@ class AgentState:
     goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
     inspections: int = 0  # places a description pointed at that the agent walked up to for a closer look
+    semantic_fallbacks: int = 0  # frontier choices the semantic gate left to the nearest frontier
 
 
 @dataclass
@@ -498,12 +499,14 @@ class NavigationAgent:
             return Proposal(self.agent_id, [], np.zeros(0))
         name = self.cfg.policy.name
         if name == "nearest-frontier":
-            d = np.array([f.distance_m for f in frontiers])
-            proposal = Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
-        elif name == "random":
-            proposal = Proposal(self.agent_id, frontiers, self.rng.random(len(frontiers)))
+            proposal = self._nearest_utilities(frontiers)
         else:
-            proposal = self._goalvlm_utilities(frontiers)
+            fc = self.cfg.frontiers
+            candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
+            if name == "random":
+                proposal = Proposal(self.agent_id, candidates, self.rng.random(len(candidates)))
+            else:
+                proposal = self._goalvlm_utilities(candidates, frontiers)
         self._last_proposal = proposal
         return proposal
 
@@ -525,17 +528,19 @@ class NavigationAgent:
         return frontiers
 
     def _offered(self, ranked: list[Frontier]) -> list[Frontier]:
-        """The frontiers this policy chooses among, out of all of them ranked by priority. The blacklist is
-        dropped before the K cut (cutting first would hand out fewer than K, and could drop the nearest).
-        Nearest frontier (Yamauchi) chooses among every frontier: a K cut by priority would make it "the
-        nearest of the big ones"."""
-        ranked = [f for f in ranked if not self._blacklisted(f.waypoint)]
-        if self.cfg.policy.name == "nearest-frontier":
-            return ranked
-        fc = self.cfg.frontiers
-        return keep_candidates(ranked, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
+        """Every frontier this agent may go to, ranked by priority: the blacklist is dropped before any K cut
+        (cutting first would hand out fewer than K, and could drop the nearest). Nearest frontier (Yamauchi)
+        chooses among all of them -- a K cut by priority would make it "the nearest of the big ones" -- the
+        other policies among the K best (``keep_candidates``)."""
+        return [f for f in ranked if not self._blacklisted(f.waypoint)]
 
-    def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
+    def _nearest_utilities(self, frontiers: list[Frontier], backend: str = "") -> Proposal:
+        d = np.array([f.distance_m for f in frontiers])
+        return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6), backend)
+
+    def _goalvlm_utilities(self, frontiers: list[Frontier], every_frontier: list[Frontier]) -> Proposal:
+        """U over the K candidates; with the semantic gate, nearest frontier over every frontier instead
+        where the reasoner prefers no candidate clearly (``PolicyConfig.semantic_gate_ratio``)."""
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
         v_ucb = self.value_map.score_points(waypoints)
         w = self.cfg.policy.vlm_weight_complement
@@ -543,6 +548,12 @@ class NavigationAgent:
         backend = ""
         if self.cfg.policy.use_reasoning and self.reasoner is not None:
             s_vlm, backend = self._frontier_scores(frontiers)
+        gate = self.cfg.policy.semantic_gate_ratio
+        if s_vlm is not None and gate is not None and s_vlm.max() < gate * float(np.median(s_vlm)):
+            # nothing on offer stands out: explore like Yamauchi (the nearest-frontier policy's own utility, so
+            # allocation and hysteresis treat it the same way)
+            self.state.semantic_fallbacks += 1
+            return self._nearest_utilities(every_frontier, backend)
         if s_vlm is None:
             utilities = v_ucb
         else:
