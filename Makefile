@@ -26,7 +26,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/goalvlm run --agents 2 --episodes 1 --max-subtasks 2 --step-budget 200 --out runs/demo
+	$(BIN)/goalvlm run --agents 2 --episodes 1 --max-subtasks 2 --out runs/demo
 
 demo-local: $(STAMP)
 	$(BIN)/goalvlm demo --agents 2 --subtasks 3 --out runs/demo-local
