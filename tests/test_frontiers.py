@@ -277,8 +277,9 @@ def test_goalvlm_offers_k_candidates_cut_after_the_blacklist(keep_nearest):
 
 
 
+
 class FavourOneFrontier:
-    """A reasoner that scores the nearest candidate `ratio` times every other one (a rule, not a model)."""
+    """A reasoner that scores the farthest candidate `ratio` times every other one (a rule, not a model)."""
 
     name = "favour-one"
 
@@ -287,47 +288,37 @@ class FavourOneFrontier:
         self.favoured: int | None = None
 
     def reason(self, request: ReasonRequest) -> ReasonResult:
-        favoured = min(request.frontiers, key=lambda f: f.distance_m)
+        favoured = max(request.frontiers, key=lambda f: f.distance_m)
         self.favoured = favoured.frontier_id
         raw = {f.frontier_id: (self.ratio if f is favoured else 1.0) for f in request.frontiers}
         total = sum(raw.values())
         return ReasonResult("", "unknown", {}, 0.5, {i: v / total for i, v in raw.items()}, self.name)
 
 
-def gated_proposal(ratio: float, gate: float | None, use_reasoning: bool = True) -> tuple[NavigationAgent, Proposal]:
+def window_proposal(slack: float | None) -> tuple[NavigationAgent, Proposal]:
     nav, fused = blocks_agent("goalvlm")
-    nav.cfg.policy.semantic_gate_ratio = gate
-    nav.cfg.policy.use_reasoning = use_reasoning
-    nav.reasoner = FavourOneFrontier(ratio)
+    nav.cfg.policy.detour_slack_m = slack
+    nav.reasoner = FavourOneFrontier(2.0)
     nav.state.goal_text = "refrigerator"
     return nav, nav.propose(fused)
 
 
-@pytest.mark.parametrize(("ratio", "semantics_decide"), [(2.0, False), (50.0, True)])
-def test_semantic_gate_leaves_the_choice_to_the_nearest_of_every_frontier_unless_the_reasoner_is_decisive(
-    ratio, semantics_decide
-):
-    nav, gated = gated_proposal(ratio, gate=3.0)
-    _, ungated = gated_proposal(ratio, gate=None)
-    k = nav.cfg.frontiers.max_candidates
-    assert len(ungated.frontiers) == k and all(f.size == 120 for f in ungated.frontiers)
-    # the preference moves the ungated choice, mild or not
-    assert ungated.frontiers[int(np.argmax(ungated.utilities))].frontier_id == nav.reasoner.favoured
-    if semantics_decide:
-        assert [f.waypoint for f in gated.frontiers] == [f.waypoint for f in ungated.frontiers]
-        np.testing.assert_array_equal(gated.utilities, ungated.utilities)
-        assert nav.state.semantic_fallbacks == 0
-    else:
-        assert len(gated.frontiers) == 6 and nav.state.semantic_fallbacks == 1  # every frontier, as Yamauchi
-        assert gated.frontiers[int(np.argmax(gated.utilities))].size == 24  # the small near one
-        d = np.array([f.distance_m for f in gated.frontiers])
-        np.testing.assert_allclose(gated.utilities, 1.0 - d / (d.max() + 1e-6))
+def test_a_detour_budget_lets_only_frontiers_near_the_nearest_compete_and_the_semantics_choose_among_them():
+    _, priced = window_proposal(None)
+    assert all(f.size == 120 for f in priced.frontiers)  # the K by priority: the small near one is not offered
+    distances = sorted(f.distance_m for f in priced.frontiers)
 
+    _, yamauchi = window_proposal(0.0)
+    assert [f.size for f in yamauchi.frontiers] == [24]
 
-def test_the_semantic_gate_needs_the_reasoner():
-    nav, gated = gated_proposal(2.0, gate=3.0, use_reasoning=False)
-    _, ungated = gated_proposal(2.0, gate=None, use_reasoning=False)
-    assert [f.waypoint for f in gated.frontiers] == [f.waypoint for f in ungated.frontiers]
-    assert len(gated.frontiers) == nav.cfg.frontiers.max_candidates
-    np.testing.assert_array_equal(gated.utilities, ungated.utilities)
-    assert nav.state.semantic_fallbacks == 0
+    # a budget that reaches the two nearest big ones: they and the small near one compete, semantics choose
+    nav, windowed = window_proposal(distances[1] - 0.47 + 0.05)
+    offered = windowed.frontiers
+    nearest_m = min(f.distance_m for f in offered)
+    assert any(f.size == 24 for f in offered) and 2 <= len(offered) <= nav.cfg.frontiers.max_candidates
+    assert all(f.distance_m <= nearest_m + nav.cfg.policy.detour_slack_m for f in offered)
+    chosen = offered[int(np.argmax(windowed.utilities))]
+    assert chosen.frontier_id == nav.reasoner.favoured and chosen.size == 120  # no distance price inside
+
+    # without a budget the same mild preference does not pay for the walk
+    assert priced.frontiers[int(np.argmax(priced.utilities))].distance_m == distances[0]

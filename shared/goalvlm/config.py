@@ -217,11 +217,14 @@ class PolicyConfig(_Section):
     # +2/-2 successes, SPL sum +0.33 / +3/-3, +0.43; val 50 (reported, not tuned on): SR 0.766 -> 0.749,
     # SPL 0.301 -> 0.301. Not the default: no gain that holds, and every ablation was measured with None.
     distance_scale_m: float | None = Field(None, gt=0)
-    # semantics move the frontier choice only when they are decisive: when the reasoner scores its best
-    # candidate at least this many times the median of the K; otherwise the agent takes the nearest of every
-    # frontier, as Yamauchi's rule (the nearest-frontier policy) would. None: the utility always decides.
-    # With the prior reasoner a ratio r is a z gap of T ln r over the median (T = 0.1): 3 ~ 0.11.
-    semantic_gate_ratio: float | None = Field(None, gt=1.0)
+    # a detour budget instead of a distance price: only frontiers at most this much (m, path) farther than the
+    # nearest one compete (up to K by priority, the nearest always among them), and the reasoner and the value
+    # map alone choose among them (distance_weight is not applied). 0 is Yamauchi's rule. None: every frontier
+    # competes, priced by distance_weight.
+    # Tried before it, on train 0-15 / 16-31 chains: a gate that let the utility choose only where the
+    # reasoner scored its best candidate >= 3x the median of the K (else the nearest of every frontier; it fell
+    # back in 60-90 % of choices): SR 0.784 -> 0.763 / 0.773 -> 0.701, SPL 0.328 -> 0.335 / 0.330 -> 0.309.
+    detour_slack_m: float | None = Field(None, ge=0.0)
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it

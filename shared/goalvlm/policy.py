@@ -95,7 +95,6 @@ class AgentState:
     goal_rejections: dict[str, int] = field(default_factory=dict)  # projections the GoalProjector refused
     memory_rejections: int = 0
     inspections: int = 0  # places a description pointed at that the agent walked up to for a closer look
-    semantic_fallbacks: int = 0  # frontier choices the semantic gate left to the nearest frontier
 
 
 @dataclass
@@ -502,11 +501,18 @@ class NavigationAgent:
             proposal = self._nearest_utilities(frontiers)
         else:
             fc = self.cfg.frontiers
-            candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
+            slack = self.cfg.policy.detour_slack_m if name == "goalvlm" else None
+            if slack is None:
+                candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
+            else:
+                # a detour budget: only frontiers at most `slack` farther than the nearest one compete
+                nearest_m = min(f.distance_m for f in frontiers)
+                window = [f for f in frontiers if f.distance_m <= nearest_m + slack]
+                candidates = keep_candidates(window, fc.max_candidates, keep_nearest=True)
             if name == "random":
                 proposal = Proposal(self.agent_id, candidates, self.rng.random(len(candidates)))
             else:
-                proposal = self._goalvlm_utilities(candidates, frontiers)
+                proposal = self._goalvlm_utilities(candidates, price_distance=slack is None)
         self._last_proposal = proposal
         return proposal
 
@@ -534,13 +540,11 @@ class NavigationAgent:
         other policies among the K best (``keep_candidates``)."""
         return [f for f in ranked if not self._blacklisted(f.waypoint)]
 
-    def _nearest_utilities(self, frontiers: list[Frontier], backend: str = "") -> Proposal:
+    def _nearest_utilities(self, frontiers: list[Frontier]) -> Proposal:
         d = np.array([f.distance_m for f in frontiers])
-        return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6), backend)
+        return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
 
-    def _goalvlm_utilities(self, frontiers: list[Frontier], every_frontier: list[Frontier]) -> Proposal:
-        """U over the K candidates; with the semantic gate, nearest frontier over every frontier instead
-        where the reasoner prefers no candidate clearly (``PolicyConfig.semantic_gate_ratio``)."""
+    def _goalvlm_utilities(self, frontiers: list[Frontier], price_distance: bool = True) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
         v_ucb = self.value_map.score_points(waypoints)
         w = self.cfg.policy.vlm_weight_complement
@@ -548,19 +552,13 @@ class NavigationAgent:
         backend = ""
         if self.cfg.policy.use_reasoning and self.reasoner is not None:
             s_vlm, backend = self._frontier_scores(frontiers)
-        gate = self.cfg.policy.semantic_gate_ratio
-        if s_vlm is not None and gate is not None and s_vlm.max() < gate * float(np.median(s_vlm)):
-            # nothing on offer stands out: explore like Yamauchi (the nearest-frontier policy's own utility, so
-            # allocation and hysteresis treat it the same way)
-            self.state.semantic_fallbacks += 1
-            return self._nearest_utilities(every_frontier, backend)
         if s_vlm is None:
             utilities = v_ucb
         else:
             # s_vlm is a distribution over the K candidates; scale to [0, 1] like the min-max-normalised UCB
             s = s_vlm / max(float(s_vlm.max()), 1e-9)
             utilities = (1.0 - w) * s + w * v_ucb
-        dw = self.cfg.policy.distance_weight
+        dw = self.cfg.policy.distance_weight if price_distance else 0.0
         if dw > 0:
             d = np.array([f.distance_m for f in frontiers])
             scale = self.cfg.policy.distance_scale_m

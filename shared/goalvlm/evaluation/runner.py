@@ -172,7 +172,6 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
         "memory_hits": sum(a.state.memory_hits for a in team.agents),
         "memory_rejections": sum(a.state.memory_rejections for a in team.agents),
         "replans": sum(a.state.replans for a in team.agents),
-        "semantic_fallbacks": sum(a.state.semantic_fallbacks for a in team.agents),
     }
     scene_name = str(episode.scene.get("seed", episode.scene))
     result = EpisodeResult(episode_id=episode_id, subtasks=subtasks, scene=scene_name, num_agents=num_agents,
