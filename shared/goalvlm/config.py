@@ -125,7 +125,8 @@ class FrontierConfig(_Section):
     # whether the goalvlm policy's K candidates trade their last for the nearest reachable frontier when that
     # is not among the K by priority (extract_frontiers always does; nearest-frontier sees every frontier).
     # True against False, train 32-127 first subtasks (96, N=2): SR 0.708 -> 0.698, SPL 0.290 -> 0.280,
-    # first divergences (46) +5/-6 successes, SPL sum -0.90: not the default
+    # first divergences (46) +5/-6 successes, SPL sum -0.90; whole chains, train 0-31 (194 subtasks): SR 0.778
+    # -> 0.742, SPL 0.329 -> 0.299: not the default
     keep_nearest_candidate: bool = False
     min_size_cells: int = 10
     fill_pocket_max_cells: int = 20  # unexplored pockets up to this size are filled first
@@ -220,7 +221,8 @@ class PolicyConfig(_Section):
     # a detour budget instead of a distance price: only frontiers at most this much (m, path) farther than the
     # nearest one compete (up to K by priority, the nearest always among them), and the reasoner and the value
     # map alone choose among them (distance_weight is not applied). 0 is Yamauchi's rule. None: every frontier
-    # competes, priced by distance_weight.
+    # competes, priced by distance_weight. 2 m, train 0-15 / 16-31 chains: SR 0.784 -> 0.742 / 0.773 -> 0.711,
+    # SPL 0.328 -> 0.333 / 0.330 -> 0.338 (nearest frontier there: 0.814 / 0.385, 0.742 / 0.314): not the default.
     # Tried before it, on train 0-15 / 16-31 chains: a gate that let the utility choose only where the
     # reasoner scored its best candidate >= 3x the median of the K (else the nearest of every frontier; it fell
     # back in 60-90 % of choices): SR 0.784 -> 0.763 / 0.773 -> 0.701, SPL 0.328 -> 0.335 / 0.330 -> 0.309.
