@@ -167,7 +167,8 @@ class PlanningConfig(_Section):
 class PolicyConfig(_Section):
     name: str = "goalvlm"  # goalvlm | nearest-frontier | random
     # w in U = (1-w) s_vlm + w v_ucb. 0.15 against 0.35, train 0-15 / 16-31: SR 0.784 -> 0.814 / 0.773 -> 0.711,
-    # SPL 0.328 -> 0.326 / 0.330 -> 0.289: no gain that holds
+    # SPL 0.328 -> 0.326 / 0.330 -> 0.289: no gain that holds. 0 (no value map in U), train 0-31 chains: SR 0.778
+    # -> 0.753, SPL 0.329 -> 0.328, although per choice the UCB points away from the goal (README, Results)
     vlm_weight_complement: float = 0.35
     replan_period_steps: int = 10
     use_reasoning: bool = True

@@ -98,6 +98,21 @@ class AgentState:
 
 
 @dataclass
+class FrontierChoice:
+    """One goalvlm frontier choice, for diagnostics (``NavigationAgent.choice_log``): every frontier on offer
+    (blacklist dropped, priority order) with what each term of the utility says about it."""
+
+    goal: str
+    world_xy: list[tuple[float, float]]
+    distance_m: list[float]
+    reasoner: list[float] | None  # the reasoner's scores over every frontier (None without reasoning)
+    value_map: list[float]  # the value map's normalised score over every frontier
+    candidates: list[int]  # which of them the utility chose among (the K)
+    chosen: int  # the utility's best candidate (before allocation and hysteresis)
+    goal_m: list[float] | None = None  # geodesic distance from each to the goal, where the caller knows it
+
+
+@dataclass
 class Proposal:
     """An agent's frontier candidates and their utilities for allocation."""
 
@@ -167,6 +182,8 @@ class NavigationAgent:
         self._glances = 0
         self._visible_labels: list[str] = []
         self._last_scores: dict[int, float] = {}
+        # set to a list to record every goalvlm frontier choice (FrontierChoice); costs extra reasoner calls
+        self.choice_log: list[FrontierChoice] | None = None
         self._fused: np.ndarray | None = None
         # cells looked at from up close (small objects are only detected there); fused by the team like the map
         self.close_seen = np.zeros(self.frame.shape, bool)
@@ -513,8 +530,27 @@ class NavigationAgent:
                 proposal = Proposal(self.agent_id, candidates, self.rng.random(len(candidates)))
             else:
                 proposal = self._goalvlm_utilities(candidates, price_distance=slack is None)
+                if self.choice_log is not None:
+                    self._log_choice(frontiers, candidates, proposal)
         self._last_proposal = proposal
         return proposal
+
+    def _log_choice(self, frontiers: list[Frontier], candidates: list[Frontier], proposal: Proposal) -> None:
+        kept_scores = self._last_scores
+        reasoner = None
+        if self.cfg.policy.use_reasoning and self.reasoner is not None:
+            scores, _ = self._frontier_scores(frontiers)
+            reasoner = None if scores is None else [float(x) for x in scores]
+        self._last_scores = kept_scores
+        value = self.value_map.score_points(np.array([f.waypoint for f in frontiers], dtype=np.int64))
+        index = {id(f): i for i, f in enumerate(frontiers)}
+        picked = candidates[int(np.argmax(proposal.utilities))]
+        self.choice_log.append(FrontierChoice(
+            goal=self.state.goal_text,
+            world_xy=[tuple(float(v) for v in self.frame.cell_to_world(*f.waypoint)) for f in frontiers],
+            distance_m=[float(f.distance_m) for f in frontiers], reasoner=reasoner,
+            value_map=[float(x) for x in value], candidates=[index[id(f)] for f in candidates],
+            chosen=index[id(picked)]))
 
     def _candidate_frontiers(self, fused: np.ndarray) -> list[Frontier]:
         agent_cell = self._agent_cell()

@@ -89,13 +89,19 @@ def build_world(cfg: GoalVLMConfig, episode, scene=None):
 
 
 def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
-                trace: EpisodeTrace | None = None, scene=None) -> tuple[EpisodeResult, dict[str, Any]]:
+                trace: EpisodeTrace | None = None, scene=None,
+                choice_log: list | None = None) -> tuple[EpisodeResult, dict[str, Any]]:
     """Run every subtask of ``episode`` (a ``goalvlm.sim.episodes.Episode``); returns the scored result
-    and run statistics. ``scene`` saves regenerating the house when the caller has it."""
+    and run statistics. ``scene`` saves regenerating the house when the caller has it. ``choice_log``
+    collects every goalvlm frontier choice (``FrontierChoice``) with each frontier's geodesic distance to
+    the goal filled in from the simulator (diagnostics: ``goalvlm.evaluation.scorers``)."""
     scene = scene if scene is not None else episode.load_scene()
     num_agents = len(episode.start_poses)
     world = build_world(cfg, episode, scene)
     team = build_team(cfg, num_agents, episode.seed)
+    if choice_log is not None:
+        for agent in team.agents:
+            agent.choice_log = choice_log
     if cfg.detector.backend == "sim":
         # one batched encoding of every label the simulated detector will compare prompts with
         from goalvlm.text import get_text_encoder
@@ -129,6 +135,14 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
         for _ in range(budget):
             observations = [_agent_observation(world.observe(i)) for i in range(num_agents)]
             actions = team.step(observations)
+            if choice_log:
+                field = None
+                for choice in reversed(choice_log):
+                    if choice.goal_m is not None:
+                        break
+                    if field is None:
+                        field = world.nav.distance_field(targets, radius=cfg.goal.success_radius_m)
+                    choice.goal_m = [float(world.nav.distance_at(field, x, y)) for x, y in choice.world_xy]
             agent_steps += num_agents
             if Action.STOP in actions:
                 stopper = actions.index(Action.STOP)

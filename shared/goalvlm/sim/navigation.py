@@ -285,6 +285,10 @@ class NavigationGrid:
         field[:] = np.where(goal, 0.0, np.where(reach, values, np.inf))
         return field
 
+    def distance_at(self, field: np.ndarray, x: float, y: float) -> float:
+        """A ``distance_field``'s value at a world point (bilinear where the four cells around it are reachable)."""
+        return self._sample(field, x, y)
+
     def _sample(self, field: np.ndarray, x: float, y: float) -> float:
         n = self.frame.size_cells
         # bilinear between the four surrounding cell centres where all are reachable (sub-cell accuracy)
