@@ -575,3 +575,28 @@ def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
     agents[0].act()
     assert agents[0]._memory_goal is None and agents[0].state.mode == Mode.EXPLORE
     assert agents[0].state.memory_rejections == 0  # its teammate's rejection, not counted twice
+
+
+class ConstantGateReasoner:
+    """Says every view looks like the goal's room (gate 0.9) and ranks frontiers uniformly."""
+
+    name = "constant-gate"
+
+    def reason(self, request):
+        from goalvlm.perception import ReasonResult
+
+        n = max(1, len(request.frontiers))
+        return ReasonResult("", "kitchen", {"kitchen": 1.0}, 0.9, {f.frontier_id: 1.0 / n for f in request.frontiers},
+                            self.name)
+
+
+@pytest.mark.parametrize(("confidence", "expected"), [("gate", 0.9), ("detector", 0.3)])
+def test_the_value_map_paints_the_reasoners_gate_or_only_the_detectors_goal_score(confidence, expected):
+    cfg = GoalVLMConfig()
+    cfg.policy.name = "goalvlm"
+    cfg.value_map.confidence = confidence
+    agent = NavigationAgent(cfg, reasoner=ConstantGateReasoner())
+    agent.state.goal_text = "refrigerator"
+    weak = Detection(prompt="refrigerator", score=0.3, box=(0, 0, 4, 4), mask=np.ones((4, 4), bool))
+    assert agent._step_confidence(weak) == pytest.approx(expected)
+    assert agent._step_confidence(None) == pytest.approx(0.9 if confidence == "gate" else 0.0)

@@ -115,6 +115,10 @@ class ValueMapConfig(_Section):
     # SR 0.766 -> 0.742, SPL 0.301 -> 0.294 (whole chains SPL -0.008 [-0.034, +0.018]; first differing
     # subtasks +5/-5, SPL sum -1.42): not the default
     score_statistic: Literal["ucb", "mean"] = "ucb"
+    # what a step paints over its view cone (c_t): "gate" (the paper: max of the detector's goal score and the
+    # reasoner's gate, i.e. how goal-like the room in view looks) or "detector" (the goal score alone: where
+    # the goal was seen, not where it might be -- the reasoner still ranks frontiers)
+    confidence: Literal["gate", "detector"] = "gate"
 
 
 class FrontierConfig(_Section):

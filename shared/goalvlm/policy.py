@@ -454,7 +454,8 @@ class NavigationAgent:
     def _step_confidence(self, best_goal: Detection | None) -> float:
         """``c_t``: the reasoner's gate (is the target plausibly here) or, without reasoning, the detector."""
         det = 0.0 if best_goal is None else float(best_goal.score)
-        if self.cfg.policy.name != "goalvlm" or not self.cfg.policy.use_reasoning or self.reasoner is None:
+        if (self.cfg.policy.name != "goalvlm" or not self.cfg.policy.use_reasoning or self.reasoner is None
+                or self.cfg.value_map.confidence == "detector"):
             return float(np.clip(det, 0.0, 1.0))
         try:
             result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=[],
