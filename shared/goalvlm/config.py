@@ -117,7 +117,9 @@ class ValueMapConfig(_Section):
     score_statistic: Literal["ucb", "mean"] = "ucb"
     # what a step paints over its view cone (c_t): "gate" (the paper: max of the detector's goal score and the
     # reasoner's gate, i.e. how goal-like the room in view looks) or "detector" (the goal score alone: where
-    # the goal was seen, not where it might be -- the reasoner still ranks frontiers)
+    # the goal was seen, not where it might be -- the reasoner still ranks frontiers). "detector" against
+    # "gate", train 0-15 / 16-31 chains: SR 0.784 -> 0.804 / 0.773 -> 0.742, SPL 0.328 -> 0.349 / 0.330 -> 0.333
+    # (0-31: 0.778 / 0.329 -> 0.773 / 0.341; nearest frontier 0.778 / 0.350, paired SPL -0.009 [-0.049, +0.034])
     confidence: Literal["gate", "detector"] = "gate"
 
 
