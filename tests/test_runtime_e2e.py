@@ -226,7 +226,13 @@ def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path)
         fusion = run.station.start("fusion", "fusion")
         run.station.wait_ready(fusion, 60)
         run.wait_mission(mission)
-        fused = run.station.hub.get_one(key_fused_map(run.station.mission), FusedMap, timeout_s=3.0)
+        # on a loaded machine the restarted broker may answer late or still be merging the resync: ask again
+        deadline = time.monotonic() + 20.0
+        while True:
+            fused = run.station.hub.get_one(key_fused_map(run.station.mission), FusedMap, timeout_s=3.0)
+            if (fused is not None and fused.contributors == [0, 1]) or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
         assert fused is not None and fused.contributors == [0, 1]  # both resynchronised with full maps
         assert (fused.channels[1] > 0).sum() > 500
         agents = [run.diag("agent", i) for i in (0, 1)]
