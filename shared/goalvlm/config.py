@@ -119,7 +119,8 @@ class ValueMapConfig(_Section):
     # reasoner's gate, i.e. how goal-like the room in view looks) or "detector" (the goal score alone: where
     # the goal was seen, not where it might be -- the reasoner still ranks frontiers). "detector" against
     # "gate", train 0-15 / 16-31 chains: SR 0.784 -> 0.804 / 0.773 -> 0.742, SPL 0.328 -> 0.349 / 0.330 -> 0.333
-    # (0-31: 0.778 / 0.329 -> 0.773 / 0.341; nearest frontier 0.778 / 0.350, paired SPL -0.009 [-0.049, +0.034])
+    # (0-31: 0.778 / 0.329 -> 0.773 / 0.341; nearest frontier 0.778 / 0.350, paired SPL -0.009 [-0.049, +0.034]);
+    # val 50 (reported, not tuned on): SR 0.766 -> 0.756, SPL 0.301 -> 0.301: not the default
     confidence: Literal["gate", "detector"] = "gate"
 
 
