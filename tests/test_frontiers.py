@@ -275,9 +275,6 @@ def test_goalvlm_offers_k_candidates_cut_after_the_blacklist(keep_nearest):
     assert (offered[-1].size == 24) == keep_nearest  # the small nearest one only where asked for
 
 
-
-
-
 class FavourOneFrontier:
     """A reasoner that scores the farthest candidate `ratio` times every other one (a rule, not a model)."""
 

@@ -516,7 +516,8 @@ class NavigationAgent:
             return Proposal(self.agent_id, [], np.zeros(0))
         name = self.cfg.policy.name
         if name == "nearest-frontier":
-            proposal = self._nearest_utilities(frontiers)
+            d = np.array([f.distance_m for f in frontiers])
+            proposal = Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
         else:
             fc = self.cfg.frontiers
             slack = self.cfg.policy.detour_slack_m if name == "goalvlm" else None
@@ -576,10 +577,6 @@ class NavigationAgent:
         chooses among all of them -- a K cut by priority would make it "the nearest of the big ones" -- the
         other policies among the K best (``keep_candidates``)."""
         return [f for f in ranked if not self._blacklisted(f.waypoint)]
-
-    def _nearest_utilities(self, frontiers: list[Frontier]) -> Proposal:
-        d = np.array([f.distance_m for f in frontiers])
-        return Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
 
     def _goalvlm_utilities(self, frontiers: list[Frontier], price_distance: bool = True) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)

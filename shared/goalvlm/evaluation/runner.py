@@ -202,13 +202,11 @@ def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
     return best
 
 
-def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool = False,
-                    out: str | None = None) -> dict[str, Any]:
-    """The worker entry of ``goalvlm eval``: generate episode ``index`` of the split, run it, return its record."""
+def load_episode(options: dict[str, Any], index: int):
+    """Episode ``index`` of ``options["split"]`` (cut to ``max_subtasks``) and its house, generated once."""
     from goalvlm.sim.episodes import generate_episode
     from goalvlm.sim.house import generate_house
 
-    cfg = config_for(options)
     houses: dict[int, Any] = {}
 
     def house(seed: int):
@@ -216,14 +214,22 @@ def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool =
             houses[seed] = generate_house(seed)
         return houses[seed]
 
-    t0 = time.perf_counter()
     episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"),
                                house=house)
     if options.get("max_subtasks"):
         episode = dataclasses.replace(episode, tasks=list(episode.tasks)[: int(options["max_subtasks"])])
+    return episode, next(iter(houses.values()))
+
+
+def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool = False,
+                    out: str | None = None) -> dict[str, Any]:
+    """The worker entry of ``goalvlm eval``: generate episode ``index`` of the split, run it, return its record."""
+    cfg = config_for(options)
+    t0 = time.perf_counter()
+    episode, scene = load_episode(options, index)
     episode_id = episode_id_for(options, index)
     trace = EpisodeTrace() if draw_trajectory else None
-    result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace, scene=next(iter(houses.values())))
+    result, stats = run_episode(episode, cfg, episode_id=episode_id, trace=trace, scene=scene)
     wall = time.perf_counter() - t0
     record = result.to_dict()
     record.update({"index": index, "wall_s": wall, **stats})

@@ -71,26 +71,14 @@ def record_choices(split: str, first: int, episodes: int, agents: int = 2, seed:
                    max_subtasks: int | None = None) -> list[FrontierChoice]:
     """Every goalvlm frontier choice of ``episodes`` episodes of ``split`` from index ``first`` (the config of
     ``goalvlm eval``: environment overrides apply)."""
-    import dataclasses
+    from goalvlm.evaluation.runner import config_for, load_episode, run_episode
 
-    from goalvlm.evaluation.runner import config_for, run_episode
-    from goalvlm.sim.episodes import generate_episode
-    from goalvlm.sim.house import generate_house
-
-    cfg = config_for({"split": split, "agents": agents})
+    options = {"split": split, "agents": agents, "seed": seed, "max_subtasks": max_subtasks}
+    cfg = config_for(options)
     log: list[FrontierChoice] = []
     for index in range(first, first + episodes):
-        houses: dict[int, object] = {}
-
-        def house(s: int, cache: dict[int, object] = houses):
-            if s not in cache:
-                cache[s] = generate_house(s)
-            return cache[s]
-
-        episode = generate_episode(split, index, num_agents=agents, seed=seed, house=house)
-        if max_subtasks:
-            episode = dataclasses.replace(episode, tasks=list(episode.tasks)[:max_subtasks])
-        run_episode(episode, cfg, scene=next(iter(houses.values())), choice_log=log)
+        episode, scene = load_episode(options, index)
+        run_episode(episode, cfg, scene=scene, choice_log=log)
     return log
 
 
