@@ -319,3 +319,26 @@ def test_a_detour_budget_lets_only_frontiers_near_the_nearest_compete_and_the_se
 
     # without a budget the same mild preference does not pay for the walk
     assert priced.frontiers[int(np.argmax(priced.utilities))].distance_m == distances[0]
+
+
+def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float = 0.35
+                  ) -> tuple[NavigationAgent, Proposal]:
+    nav, fused = blocks_agent("goalvlm")
+    nav.cfg.policy.vlm_weight_complement = value_map_weight
+    nav.cfg.policy.tour_frontiers = 6
+    nav.cfg.policy.tour_semantic_weight = semantic_weight
+    nav.reasoner = FavourOneFrontier(ratio)
+    nav.state.goal_text = "refrigerator"
+    return nav, nav.propose(fused)
+
+
+def test_a_tour_clears_the_small_near_frontier_first_unless_the_reasoner_is_sure_of_a_far_one():
+    nav, swept = tour_proposal(0.0, 2.0)
+    assert len(swept.frontiers) == 6 and any(f.size == 24 for f in swept.frontiers)  # K by priority + nearest
+    assert [f.size for f in swept.frontiers[:4]] == [120] * 4
+    assert swept.utilities.max() == pytest.approx(1.0) and np.all(swept.utilities > 0)
+    assert swept.frontiers[int(np.argmax(swept.utilities))].size == 24
+
+    nav, sure = tour_proposal(1.0, 200.0, value_map_weight=0.0)  # the weights are the reasoner's alone
+    chosen = sure.frontiers[int(np.argmax(sure.utilities))]
+    assert chosen.frontier_id == nav.reasoner.favoured and chosen.size == 120

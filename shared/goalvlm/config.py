@@ -235,6 +235,13 @@ class PolicyConfig(_Section):
     # reasoner scored its best candidate >= 3x the median of the K (else the nearest of every frontier; it fell
     # back in 60-90 % of choices): SR 0.784 -> 0.763 / 0.773 -> 0.701, SPL 0.328 -> 0.335 / 0.330 -> 0.309.
     detour_slack_m: float | None = Field(None, ge=0.0)
+    # plan a tour instead of choosing one frontier at a time (goalvlm only; 0: off): over this many frontiers
+    # (the K candidates, then the nearest others), go first where the tour's expected walk until the goal is
+    # found is least (goalvlm.tour), each frontier weighted (1 - tour_semantic_weight) / n + tour_semantic_weight
+    # x its share of the semantic utility ((1-w) s_vlm + w v_ucb); distance_weight is not applied (the tour
+    # prices the walk)
+    tour_frontiers: int = Field(0, ge=0, le=10)
+    tour_semantic_weight: float = Field(0.5, ge=0.0, le=1.0)
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it

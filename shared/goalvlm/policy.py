@@ -47,6 +47,7 @@ from goalvlm.perception import (
     ReasonRequest,
 )
 from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
+from goalvlm.tour import between_bound_m, first_leg_latencies
 from goalvlm.value_map import ValueMap, ViewRays
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
@@ -521,7 +522,10 @@ class NavigationAgent:
         else:
             fc = self.cfg.frontiers
             slack = self.cfg.policy.detour_slack_m if name == "goalvlm" else None
-            if slack is None:
+            tour = self.cfg.policy.tour_frontiers if name == "goalvlm" else 0
+            if tour:
+                candidates = self._tour_candidates(frontiers, tour)
+            elif slack is None:
                 candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
             else:
                 # a detour budget: only frontiers at most `slack` farther than the nearest one compete
@@ -530,10 +534,12 @@ class NavigationAgent:
                 candidates = keep_candidates(window, fc.max_candidates, keep_nearest=True)
             if name == "random":
                 proposal = Proposal(self.agent_id, candidates, self.rng.random(len(candidates)))
+            elif tour:
+                proposal = self._tour_utilities(candidates)
             else:
                 proposal = self._goalvlm_utilities(candidates, price_distance=slack is None)
-                if self.choice_log is not None:
-                    self._log_choice(frontiers, candidates, proposal)
+            if name == "goalvlm" and self.choice_log is not None:
+                self._log_choice(frontiers, candidates, proposal)
         self._last_proposal = proposal
         return proposal
 
@@ -577,6 +583,26 @@ class NavigationAgent:
         chooses among all of them -- a K cut by priority would make it "the nearest of the big ones" -- the
         other policies among the K best (``keep_candidates``)."""
         return [f for f in ranked if not self._blacklisted(f.waypoint)]
+
+    def _tour_candidates(self, frontiers: list[Frontier], size: int) -> list[Frontier]:
+        """The K candidates by priority, then the nearest of the others, up to ``size`` in all."""
+        kept = keep_candidates(frontiers, min(self.cfg.frontiers.max_candidates, size), keep_nearest=False)
+        rest = sorted((f for f in frontiers if not any(f is k for k in kept)),
+                      key=lambda f: (f.distance_m, -f.size, f.waypoint))
+        return kept + rest[: max(size - len(kept), 0)]
+
+    def _tour_utilities(self, frontiers: list[Frontier]) -> Proposal:
+        """Utility of going to each frontier first: the best tour's expected latency from it, as
+        ``least / its own`` (1 for the best first leg)."""
+        semantic = self._goalvlm_utilities(frontiers, price_distance=False)
+        share = semantic.utilities / semantic.utilities.sum() if semantic.utilities.sum() > 0 else 0.0
+        lam = self.cfg.policy.tour_semantic_weight
+        weights = (1.0 - lam) / len(frontiers) + lam * share
+        start = np.array([f.distance_m for f in frontiers])
+        points = np.array([f.waypoint for f in frontiers], dtype=np.float64) * self.res
+        latency = first_leg_latencies(start, between_bound_m(points, start), weights)
+        utilities = latency.min() / np.maximum(latency, 1e-9)
+        return Proposal(self.agent_id, frontiers, utilities, semantic.reason_backend)
 
     def _goalvlm_utilities(self, frontiers: list[Frontier], price_distance: bool = True) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
