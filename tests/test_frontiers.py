@@ -321,9 +321,10 @@ def test_a_detour_budget_lets_only_frontiers_near_the_nearest_compete_and_the_se
     assert priced.frontiers[int(np.argmax(priced.utilities))].distance_m == distances[0]
 
 
-def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float = 0.35
+def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float = 0.35, paths: str = "bound"
                   ) -> tuple[NavigationAgent, Proposal]:
     nav, fused = blocks_agent("goalvlm")
+    nav.cfg.policy.tour_paths = paths
     nav.cfg.policy.vlm_weight_complement = value_map_weight
     nav.cfg.policy.tour_frontiers = 6
     nav.cfg.policy.tour_semantic_weight = semantic_weight
@@ -332,13 +333,14 @@ def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float 
     return nav, nav.propose(fused)
 
 
-def test_a_tour_clears_the_small_near_frontier_first_unless_the_reasoner_is_sure_of_a_far_one():
-    nav, swept = tour_proposal(0.0, 2.0)
+@pytest.mark.parametrize("paths", ["bound", "geodesic"])
+def test_a_tour_clears_the_small_near_frontier_first_unless_the_reasoner_is_sure_of_a_far_one(paths):
+    nav, swept = tour_proposal(0.0, 2.0, paths=paths)
     assert len(swept.frontiers) == 6 and any(f.size == 24 for f in swept.frontiers)  # K by priority + nearest
     assert [f.size for f in swept.frontiers[:4]] == [120] * 4
     assert swept.utilities.max() == pytest.approx(1.0) and np.all(swept.utilities > 0)
     assert swept.frontiers[int(np.argmax(swept.utilities))].size == 24
 
-    nav, sure = tour_proposal(1.0, 200.0, value_map_weight=0.0)  # the weights are the reasoner's alone
+    nav, sure = tour_proposal(1.0, 200.0, value_map_weight=0.0, paths=paths)  # the weights are the reasoner's alone
     chosen = sure.frontiers[int(np.argmax(sure.utilities))]
     assert chosen.frontier_id == nav.reasoner.favoured and chosen.size == 120

@@ -2,7 +2,7 @@ import itertools
 
 import numpy as np
 import pytest
-from goalvlm.tour import MAX_TOUR_FRONTIERS, between_bound_m, first_leg_latencies
+from goalvlm.tour import MAX_TOUR_FRONTIERS, between_bound_m, between_geodesic_m, first_leg_latencies
 
 
 def brute_force(start, between, weights):
@@ -77,3 +77,19 @@ def test_bad_tours_are_refused_with_a_reason():
     with pytest.raises(ValueError, match="too large"):
         n = MAX_TOUR_FRONTIERS + 1
         first_leg_latencies(np.ones(n), np.ones((n, n)), np.ones(n))
+
+
+def test_geodesic_paths_between_frontiers_go_round_a_wall_that_the_bound_sees_through():
+    traversable = np.ones((200, 200), bool)
+    traversable[96:105, :180] = False  # an inflated wall, open at its right end
+    waypoints = np.array([[90, 20], [110, 20], [90, 60]])
+    marched = between_geodesic_m(traversable, waypoints, 0.05, window=(0, 200, 0, 200))
+    assert np.allclose(marched, marched.T) and np.allclose(np.diag(marched), 0.0)
+    assert marched[0, 2] == pytest.approx(2.0, abs=0.1)  # same side: the straight line
+    # either side of the wall: round its end at column 180, about 2 x 8 m
+    assert 15.5 < marched[0, 1] < 17.5
+    assert between_bound_m(waypoints * 0.05, np.zeros(3))[0, 1] == pytest.approx(1.0)
+    # a window that cuts the way round leaves them unconnected
+    assert np.isinf(between_geodesic_m(traversable, waypoints, 0.05, window=(80, 120, 0, 100))[0, 1])
+    with pytest.raises(ValueError):
+        between_geodesic_m(traversable, waypoints[:, :1], 0.05)

@@ -242,6 +242,9 @@ class PolicyConfig(_Section):
     # prices the walk)
     tour_frontiers: int = Field(0, ge=0, le=10)
     tour_semantic_weight: float = Field(0.5, ge=0.0, le=1.0)
+    # the tour's paths between frontiers: "bound" (straight line or the difference of the paths from the agent,
+    # whichever is longer: no march) or "geodesic" (marched from each frontier on 20 cm blocks)
+    tour_paths: Literal["bound", "geodesic"] = "bound"
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it

@@ -47,7 +47,7 @@ from goalvlm.perception import (
     ReasonRequest,
 )
 from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
-from goalvlm.tour import between_bound_m, first_leg_latencies
+from goalvlm.tour import between_bound_m, between_geodesic_m, first_leg_latencies
 from goalvlm.value_map import ValueMap, ViewRays
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
@@ -199,6 +199,8 @@ class NavigationAgent:
         self._team_bodies: np.ndarray | None = None  # the team trail grown by a body, when the team has it
         self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
+        # the planner's map the last frontiers were found on, and its explored box
+        self._last_traversable: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
         self._arrival_steps = 0
         self._second_pass = False
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
@@ -567,6 +569,12 @@ class NavigationAgent:
         trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
+        rows, cols = np.nonzero(explored)
+        if rows.size:
+            margin = 10  # paths may skirt the explored box through unknown space, as extract_frontiers allows
+            window = (int(rows.min()) - margin, int(rows.max()) + margin + 1,
+                      int(cols.min()) - margin, int(cols.max()) + margin + 1)
+            self._last_traversable = (trav, window)
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
         frontiers = self._offered(extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None,
                                                     self.res, max_candidates=0))
@@ -600,7 +608,13 @@ class NavigationAgent:
         weights = (1.0 - lam) / len(frontiers) + lam * share
         start = np.array([f.distance_m for f in frontiers])
         points = np.array([f.waypoint for f in frontiers], dtype=np.float64) * self.res
-        latency = first_leg_latencies(start, between_bound_m(points, start), weights)
+        between = between_bound_m(points, start)
+        if self.cfg.policy.tour_paths == "geodesic" and self._last_traversable is not None:
+            # never below the bound (coarse blocks open passages a little wider than they are)
+            trav, window = self._last_traversable
+            marched = between_geodesic_m(trav, np.array([f.waypoint for f in frontiers]), self.res, window)
+            between = np.where(np.isfinite(marched), np.maximum(marched, between), between)
+        latency = first_leg_latencies(start, between, weights)
         utilities = latency.min() / np.maximum(latency, 1e-9)
         return Proposal(self.agent_id, frontiers, utilities, semantic.reason_backend)
 

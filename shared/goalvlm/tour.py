@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from goalvlm.planning import geodesic_distance
+
 MAX_TOUR_FRONTIERS = 10  # 2^10 x 10 states: a few ms; beyond that a tour is not worth its cost
 
 
@@ -64,4 +66,39 @@ def between_bound_m(points_m: np.ndarray, start_m: np.ndarray) -> np.ndarray:
     return np.maximum(straight, np.abs(d[:, None] - d[None, :]))
 
 
-__all__ = ["MAX_TOUR_FRONTIERS", "between_bound_m", "first_leg_latencies"]
+def between_geodesic_m(traversable: np.ndarray, waypoints: np.ndarray, resolution_m: float,
+                       window: tuple[int, int, int, int] | None = None, block: int = 4) -> np.ndarray:
+    """Paths between frontier waypoints (m), marched from each on ``block`` x ``block`` cell blocks of the
+    traversable map inside ``window = (row0, row1, col0, col1)`` (the explored box; default: the waypoints'
+    box) -- a block is open where any of its cells is, so a one-cell passage stays open and walls thinner
+    than two blocks vanish (the planner's map inflates walls by the agent radius, ~9 cells);
+    ``inf`` where no path stays inside the window. A march per waypoint on the full map would cost more than
+    the rest of a replan; on 20 cm blocks it is a few milliseconds."""
+    trav = np.asarray(traversable, dtype=bool)
+    pts = np.asarray(waypoints, dtype=np.int64)
+    if trav.ndim != 2 or pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"need a 2-D map and (n, 2) waypoints, got {trav.shape} and {pts.shape}")
+    if block < 1 or resolution_m <= 0:
+        raise ValueError("block must be >= 1 and the resolution positive")
+    if window is None:
+        window = (int(pts[:, 0].min()), int(pts[:, 0].max()) + 1, int(pts[:, 1].min()), int(pts[:, 1].max()) + 1)
+    r0, r1, c0, c1 = (int(v) for v in window)
+    r0, c0 = min(max(r0, 0), int(pts[:, 0].min())), min(max(c0, 0), int(pts[:, 1].min()))
+    r1 = max(min(r1, trav.shape[0]), int(pts[:, 0].max()) + 1)
+    c1 = max(min(c1, trav.shape[1]), int(pts[:, 1].max()) + 1)
+    nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
+    padded = np.zeros((nr * block, nc * block), bool)
+    padded[: r1 - r0, : c1 - c0] = trav[r0:r1, c0:c1]
+    coarse = padded.reshape(nr, block, nc, block).any(axis=(1, 3))
+    cells = ((pts[:, 0] - r0) // block, (pts[:, 1] - c0) // block)
+    coarse[cells] = True  # a waypoint is traversable by construction; its block must be a source
+    n = len(pts)
+    out = np.zeros((n, n))
+    for i in range(n):
+        source = np.zeros_like(coarse)
+        source[cells[0][i], cells[1][i]] = True
+        out[i] = geodesic_distance(coarse, source)[cells] * block * resolution_m
+    return np.minimum(out, out.T)  # one march per direction; the fields differ by discretisation only
+
+
+__all__ = ["MAX_TOUR_FRONTIERS", "between_bound_m", "between_geodesic_m", "first_leg_latencies"]
