@@ -3,7 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 from goalvlm.evaluation.runner import config_for, run_episode
-from goalvlm.evaluation.scorers import summarise
+from goalvlm.evaluation.scorers import by_position, summarise
 from goalvlm.policy import FrontierChoice
 from goalvlm.sim.episodes import generate_episode
 
@@ -40,6 +40,17 @@ def test_choices_without_ground_truth_or_a_real_choice_are_left_out():
     assert s["candidates"]["utility"] == {"goal_nearest": 1.0, "regret_m": 0.0, "n": 1}
 
 
+def test_choices_are_scored_by_subtask_position_apart():
+    first = dataclasses.replace(choice([1.0, 2.0], [3.0, 1.0], [0.9, 0.1], [0.1, 0.2], [0, 1], 0), position=0)
+    later = dataclasses.replace(first, reasoner=[0.1, 0.9], position=3)
+    unplaced = dataclasses.replace(first, position=None)
+    split = by_position([first, later, unplaced])
+    assert split["first subtask"]["every frontier"]["reasoner"] == {"goal_nearest": 0.0, "regret_m": 1.0, "n": 1}
+    assert split["later subtasks"]["every frontier"]["reasoner"] == {"goal_nearest": 1.0, "regret_m": 0.0, "n": 1}
+    assert by_position([]) == {"first subtask": {"candidates": {}, "every frontier": {}},
+                               "later subtasks": {"candidates": {}, "every frontier": {}}}
+
+
 @pytest.mark.slow
 def test_logging_choices_changes_nothing_and_gives_every_frontier_its_distance_to_the_goal():
     cfg = config_for({"split": "train", "agents": 2})
@@ -53,4 +64,5 @@ def test_logging_choices_changes_nothing_and_gives_every_frontier_its_distance_t
     assert log and all(c.goal_m is not None and len(c.goal_m) == len(c.distance_m) for c in log)
     assert all(c.reasoner is not None and abs(sum(c.reasoner) - 1.0) < 1e-6 for c in log)
     assert all(c.chosen in c.candidates for c in log)
+    assert all(c.position == 0 for c in log)  # the one subtask
     assert any(np.isfinite(c.goal_m).any() for c in log)

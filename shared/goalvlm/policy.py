@@ -111,6 +111,7 @@ class FrontierChoice:
     candidates: list[int]  # which of them the utility chose among (the K)
     chosen: int  # the utility's best candidate (before allocation and hysteresis)
     goal_m: list[float] | None = None  # geodesic distance from each to the goal, where the caller knows it
+    position: int | None = None  # the subtask's place in its episode's chain, where the caller knows it
 
 
 @dataclass

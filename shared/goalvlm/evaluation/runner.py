@@ -143,6 +143,7 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
                     if field is None:
                         field = world.nav.distance_field(targets, radius=cfg.goal.success_radius_m)
                     choice.goal_m = [float(world.nav.distance_at(field, x, y)) for x, y in choice.world_xy]
+                    choice.position = position
             agent_steps += num_agents
             if Action.STOP in actions:
                 stopper = actions.index(Action.STOP)

@@ -4,7 +4,8 @@
 geodesic distance to the goal (``FrontierChoice``); ``summarise`` scores each *scorer* -- the nearest
 frontier, the reasoner, the value map, the policy's own utility, a seeded random pick -- by how often its best
 frontier is the one nearest the goal, and by its regret: walk to the frontier plus the frontier's distance to
-the goal, minus the best such sum. Over the K candidates the utility chose among, and over every frontier.
+the goal, minus the best such sum. Over the K candidates the utility chose among, and over every frontier;
+over all choices and (``by_position``) over the first subtasks' and the later subtasks' apart.
 
     python -m goalvlm.evaluation.scorers --split train --first 0 --episodes 8
 """
@@ -67,6 +68,15 @@ def summarise(choices: Iterable[FrontierChoice], seed: int = 0) -> dict[str, dic
             for scope, by_name in tallies.items()}
 
 
+def by_position(choices: Iterable[FrontierChoice], seed: int = 0) -> dict[str, dict]:
+    """``summarise`` of the first subtasks' choices and of the later subtasks' apart: on a later subtask
+    the house is mostly mapped and the reasoner sees landmarks near most frontiers; on a first one it
+    rarely does."""
+    choices = list(choices)
+    return {"first subtask": summarise([c for c in choices if c.position == 0], seed),
+            "later subtasks": summarise([c for c in choices if c.position is not None and c.position > 0], seed)}
+
+
 def record_choices(split: str, first: int, episodes: int, agents: int = 2, seed: int | None = None,
                    max_subtasks: int | None = None) -> list[FrontierChoice]:
     """Every goalvlm frontier choice of ``episodes`` episodes of ``split`` from index ``first`` (the config of
@@ -92,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-subtasks", type=int, default=None)
     args = parser.parse_args(argv)
     log = record_choices(args.split, args.first, args.episodes, args.agents, args.seed, args.max_subtasks)
-    print(json.dumps({"choices": len(log), **summarise(log)}, indent=2))
+    print(json.dumps({"choices": len(log), **summarise(log), "by position": by_position(log)}, indent=2))
 
 
 if __name__ == "__main__":
