@@ -124,3 +124,47 @@ def test_no_frontiers_and_bad_input():
         allocate_greedy(np.zeros((2, 3)), np.zeros((2, 2)), neighbour_radius_cells=5)
     with pytest.raises(ValueError, match="unknown allocation"):
         allocate("auction", np.zeros((1, 1)))
+
+
+def waiting_team(max_wait: int):
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.policy import NavigationAgent, Team
+
+    cfg = GoalVLMConfig()
+    cfg.mapping.map_size_cells = 100
+    cfg.coordination.move_together_max_wait = max_wait
+    agents = [NavigationAgent(cfg, agent_id=i) for i in range(2)]
+    for a in agents:
+        a.start_subtask("sofa")
+        x, y = a.frame.cell_to_world(50, 50)
+        a._pose = (float(x), float(y), 0.0)
+        a.controller.update(a._agent_rc(), 0.0)
+    return Team(agents), agents
+
+
+def test_a_step_forward_waits_for_a_turning_teammate_at_most_max_wait_steps_in_a_row():
+    from goalvlm.actions import Action
+
+    team, (walker, turner) = waiting_team(1)
+    held = team._move_together([Action.FORWARD, Action.TURN_LEFT_S])
+    assert held[1] == Action.TURN_LEFT_S and held[0] in (Action.TURN_LEFT_S, Action.TURN_RIGHT_S)
+    assert walker.state.last_action == held[0] and "waiting" in walker.state.why
+    # the controller was told: the step forward that did not happen is not taken for a bump
+    assert not walker.controller.update(walker._agent_rc(), 0.0)
+    assert team._move_together([Action.FORWARD, Action.TURN_RIGHT])[0] == Action.FORWARD  # waited enough
+    assert team._move_together([Action.FORWARD, Action.FORWARD]) == [Action.FORWARD] * 2
+    again = team._move_together([Action.FORWARD, Action.TURN_LEFT])[0]
+    assert again.is_turn and again.turn_sign() == -held[0].turn_sign()  # the next wait turns the other way
+
+
+def test_nobody_waits_for_a_teammate_that_approaches_the_goal_and_an_approach_never_waits():
+    from goalvlm.actions import Action
+    from goalvlm.policy import Mode
+
+    team, (walker, turner) = waiting_team(3)
+    turner.state.mode = Mode.APPROACH  # e.g. it looks around while the one nearer the goal walks there
+    assert team._move_together([Action.FORWARD, Action.TURN_LEFT]) == [Action.FORWARD, Action.TURN_LEFT]
+    turner.state.mode, walker.state.mode = Mode.EXPLORE, Mode.APPROACH
+    assert team._move_together([Action.FORWARD, Action.TURN_LEFT]) == [Action.FORWARD, Action.TURN_LEFT]
+    team, _ = waiting_team(2)  # nobody turning: nothing changes
+    assert team._move_together([Action.FORWARD, Action.FORWARD]) == [Action.FORWARD, Action.FORWARD]

@@ -282,6 +282,11 @@ class CoordinationConfig(_Section):
     # once the goal is confirmed only the agent nearest to it walks there (the team's path length counts
     # each step some agent moves); the others turn on the spot, which keeps them looking
     single_approacher: bool = True
+    # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
+    # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
+    # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at
+    # most this many steps in a row; 0: off), so the steps forward of the team fall together more often
+    move_together_max_wait: int = Field(0, ge=0)
 
 
 class DetectorConfig(_Section):

@@ -201,6 +201,8 @@ class NavigationAgent:
         self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
         # the planner's map the last frontiers were found on, and its explored box
+        self._waits = 0  # steps forward held back in a row by the team (CoordinationConfig.move_together_max_wait)
+        self._wait_side = 1
         self._last_traversable: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
         self._arrival_steps = 0
         self._second_pass = False
@@ -724,6 +726,17 @@ class NavigationAgent:
             self.state.mode = Mode.STOP
         return action
 
+    def wait_a_step(self) -> Action:
+        """A 10-degree turn in place of the step forward ``act`` chose (the team holds this agent back), to
+        alternating sides so waits do not add up to a turn; the controller is told, so the step forward it
+        expected is not taken for a bump."""
+        self._waits += 1
+        self._wait_side = -self._wait_side
+        action = Action.TURN_LEFT_S if self._wait_side > 0 else Action.TURN_RIGHT_S
+        self.state.last_action = action
+        self.state.why = "waiting for a teammate to turn: " + self.state.why
+        return self.controller.record_turn(action, self._agent_rc(), self._pose[2])
+
     def _glance(self, rc: tuple[float, float]) -> Action | None:
         """Instead of a 30-degree turn, look again at a detection of the goal that is not confirmed yet: a
         small turn towards it, so the next frame holds it too (``PolicyConfig.glance_turns``). Confirmation
@@ -994,7 +1007,26 @@ class Team:
         if needing:
             self._allocate(needing)
         self._choose_approacher()
-        return [a.act(self.fused) for a in self.agents]
+        actions = [a.act(self.fused) for a in self.agents]
+        if len(self.agents) > 1 and self.agents[0].cfg.coordination.move_together_max_wait > 0:
+            actions = self._move_together(actions)
+        return actions
+
+    def _move_together(self, actions: list[Action]) -> list[Action]:
+        """Hold back exploring agents' steps forward by a small turn while an exploring teammate turns (see
+        ``CoordinationConfig.move_together_max_wait``); an approach is never held back."""
+        exploring = [a.state.mode == Mode.EXPLORE and a.projector.confirmed is None and a._memory_goal is None
+                     for a in self.agents]
+        turning = any(e and act.is_turn for e, act in zip(exploring, actions, strict=True))
+        limit = self.agents[0].cfg.coordination.move_together_max_wait
+        out = []
+        for agent, explores, action in zip(self.agents, exploring, actions, strict=True):
+            if turning and explores and action == Action.FORWARD and agent._waits < limit:
+                action = agent.wait_a_step()
+            elif action == Action.FORWARD:
+                agent._waits = 0
+            out.append(action)
+        return out
 
     def _choose_approacher(self) -> None:
         """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around."""
