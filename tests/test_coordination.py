@@ -168,3 +168,12 @@ def test_nobody_waits_for_a_teammate_that_approaches_the_goal_and_an_approach_ne
     assert team._move_together([Action.FORWARD, Action.TURN_LEFT]) == [Action.FORWARD, Action.TURN_LEFT]
     team, _ = waiting_team(2)  # nobody turning: nothing changes
     assert team._move_together([Action.FORWARD, Action.FORWARD]) == [Action.FORWARD, Action.FORWARD]
+
+
+def test_waiting_only_for_small_turns_lets_a_teammate_look_around_alone():
+    from goalvlm.actions import Action
+
+    team, (walker, _) = waiting_team(1)
+    walker.cfg.coordination.move_together_small_turns_only = True
+    assert team._move_together([Action.FORWARD, Action.TURN_LEFT]) == [Action.FORWARD, Action.TURN_LEFT]
+    assert team._move_together([Action.FORWARD, Action.TURN_RIGHT_S])[0].is_turn

@@ -1017,7 +1017,10 @@ class Team:
         ``CoordinationConfig.move_together_max_wait``); an approach is never held back."""
         exploring = [a.state.mode == Mode.EXPLORE and a.projector.confirmed is None and a._memory_goal is None
                      for a in self.agents]
-        turning = any(e and act.is_turn for e, act in zip(exploring, actions, strict=True))
+        small = self.agents[0].cfg.coordination.move_together_small_turns_only
+        turns = (Action.TURN_LEFT_S, Action.TURN_RIGHT_S) if small else (
+            Action.TURN_LEFT, Action.TURN_RIGHT, Action.TURN_LEFT_S, Action.TURN_RIGHT_S)
+        turning = any(e and act in turns for e, act in zip(exploring, actions, strict=True))
         limit = self.agents[0].cfg.coordination.move_together_max_wait
         out = []
         for agent, explores, action in zip(self.agents, exploring, actions, strict=True):
