@@ -336,6 +336,7 @@ def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float 
 @pytest.mark.parametrize("paths", ["bound", "geodesic"])
 def test_a_tour_clears_the_small_near_frontier_first_unless_the_reasoner_is_sure_of_a_far_one(paths):
     nav, swept = tour_proposal(0.0, 2.0, paths=paths)
+    assert (nav._last_traversable is not None) == (paths == "geodesic")  # only a marched tour keeps the map
     assert len(swept.frontiers) == 6 and any(f.size == 24 for f in swept.frontiers)  # K by priority + nearest
     assert [f.size for f in swept.frontiers[:4]] == [120] * 4
     assert swept.utilities.max() == pytest.approx(1.0) and np.all(swept.utilities > 0)

@@ -200,9 +200,9 @@ class NavigationAgent:
         self._team_bodies: np.ndarray | None = None  # the team trail grown by a body, when the team has it
         self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
-        # the planner's map the last frontiers were found on, and its explored box
         self._waits = 0  # steps forward held back in a row by the team (CoordinationConfig.move_together_max_wait)
         self._wait_side = 1
+        # the planner's map the last frontiers were found on, and its explored box (for geodesic tours only)
         self._last_traversable: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
         self._arrival_steps = 0
         self._second_pass = False
@@ -572,8 +572,8 @@ class NavigationAgent:
         trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
-        rows, cols = np.nonzero(explored)
-        if rows.size:
+        rows, cols = np.nonzero(explored) if self._tours_marched() else ((), ())
+        if len(rows):
             margin = 10  # paths may skirt the explored box through unknown space, as extract_frontiers allows
             window = (int(rows.min()) - margin, int(rows.max()) + margin + 1,
                       int(cols.min()) - margin, int(cols.max()) + margin + 1)
@@ -594,6 +594,10 @@ class NavigationAgent:
         chooses among all of them -- a K cut by priority would make it "the nearest of the big ones" -- the
         other policies among the K best (``keep_candidates``)."""
         return [f for f in ranked if not self._blacklisted(f.waypoint)]
+
+    def _tours_marched(self) -> bool:
+        p = self.cfg.policy
+        return p.name == "goalvlm" and p.tour_frontiers > 0 and p.tour_paths == "geodesic"
 
     def _tour_candidates(self, frontiers: list[Frontier], size: int) -> list[Frontier]:
         """The K candidates by priority, then the nearest of the others, up to ``size`` in all."""
