@@ -287,9 +287,9 @@ class CoordinationConfig(_Section):
     # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at
     # most this many steps in a row; 0: off), so the steps forward of the team fall together more often.
     # 1 against off, goalvlm on train 0-31 chains (defaults SR 0.778 / SPL 0.329): SR 0.691, SPL 0.306 (path
-    # overhead 1.43 -> 1.31, but budget failures 28 -> 42: teammates look around in bursts of 30-degree
-    # turns); with move_together_small_turns_only 0.773 / 0.340 (overhead 1.39). Not the default: the gain
-    # is noise-sized, and it changes every policy's rows (nearest frontier's too)
+    # overhead 1.41-1.45 in the other train runs -> 1.31, but budget failures 28-29 -> 42: teammates look
+    # around in bursts of 30-degree turns); with move_together_small_turns_only 0.773 / 0.340 (overhead
+    # 1.39). Not the default: the gain is noise-sized, and it changes every policy's rows (nearest frontier's)
     move_together_max_wait: int = Field(0, ge=0)
     # wait only for a teammate's 10-degree turn (a correction: it walks on next step), not a 30-degree one
     # (it looks around, and keeps turning)
