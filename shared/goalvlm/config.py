@@ -241,8 +241,9 @@ class PolicyConfig(_Section):
     # x its share of the semantic utility ((1-w) s_vlm + w v_ucb); distance_weight is not applied (the tour
     # prices the walk). 6 against off, train 0-31 chains (defaults SR 0.778 / SPL 0.329, nearest frontier
     # 0.778 / 0.350): weight 0.5 SR 0.742 / SPL 0.338; weight 0 (a pure minimum-latency sweep) 0.763 / 0.337;
-    # weight 0.5 with geodesic paths 0.747 / 0.333: a tour sweeps no better than Yamauchi's nearest-first
-    # here (frontiers are mostly cleared from afar, not visited). Not the default
+    # (val 50: 0.756 / 0.303 against 0.766 / 0.301); weight 0.5 with geodesic paths 0.747 / 0.333: a tour
+    # sweeps no better than Yamauchi's nearest-first here (frontiers are mostly cleared from afar, not
+    # visited). Not the default
     tour_frontiers: int = Field(0, ge=0, le=10)
     tour_semantic_weight: float = Field(0.5, ge=0.0, le=1.0)
     # the tour's paths between frontiers: "bound" (straight line or the difference of the paths from the agent,
