@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from goalvlm.config import FrontierConfig
-from goalvlm.planning import _check_cell, _check_grid, _clip_window, disk_kernel, geodesic_distance
+from goalvlm.planning import _check_cell, _check_grid, _clip_window, block_any, disk_kernel, geodesic_distance
 
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -116,12 +116,7 @@ def extract_frontiers(
         trav[agent] = True
         # every waypoint is an explored cell: march only over the explored bounding box (plus a margin for
         # paths that skirt it through unknown space), usually far less than the whole map
-        rows, cols = np.nonzero(explored)
-        m = waypoint_radius_cells
-        window = (
-            min(int(rows.min()), agent[0]) - m, max(int(rows.max()), agent[0]) + m + 1,
-            min(int(cols.min()), agent[1]) - m, max(int(cols.max()), agent[1]) + m + 1,
-        )
+        window = explored_window(explored, agent, waypoint_radius_cells)
         distance_field = _agent_distance_field(trav, source, window, cfg.distance_field_block_cells)
     elif distance_field.shape != obstacle.shape:
         raise ValueError(f"distance_field has shape {distance_field.shape}, expected {obstacle.shape}")
@@ -160,6 +155,16 @@ def extract_frontiers(
     return [dataclasses.replace(f, frontier_id=k) for k, f in enumerate(kept)]
 
 
+def explored_window(explored: np.ndarray, agent_cell: tuple[int, int], margin: int) -> tuple[int, int, int, int]:
+    """``(row0, row1, col0, col1)``: the bounding box of the explored cells and the agent, grown by ``margin``
+    (for paths that skirt it through unknown space); not clipped to the map."""
+    rows, cols = np.nonzero(explored)
+    if rows.size == 0:
+        rows, cols = np.array([agent_cell[0]]), np.array([agent_cell[1]])
+    return (min(int(rows.min()), agent_cell[0]) - margin, max(int(rows.max()), agent_cell[0]) + margin + 1,
+            min(int(cols.min()), agent_cell[1]) - margin, max(int(cols.max()), agent_cell[1]) + margin + 1)
+
+
 def keep_candidates(ranked: list[Frontier], limit: int, keep_nearest: bool = True) -> list[Frontier]:
     """The K candidates out of frontiers ranked by priority: the first ``limit`` (0: all), and with
     ``keep_nearest`` the last of them traded for the nearest reachable frontier where that is not among them.
@@ -187,14 +192,9 @@ def _agent_distance_field(traversable: np.ndarray, source: np.ndarray, window: t
         return geodesic_distance(traversable, source, window=window)
     h, w = traversable.shape
     r0, r1, c0, c1 = _clip_window(window, traversable.shape)
-    nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
-
-    def blocks(grid: np.ndarray) -> np.ndarray:
-        padded = np.zeros((nr * block, nc * block), bool)  # the window, padded to whole blocks
-        padded[: r1 - r0, : c1 - c0] = grid[r0:r1, c0:c1]
-        return padded.reshape(nr, block, nc, block).any(axis=(1, 3))
-
-    coarse = geodesic_distance(blocks(traversable), blocks(source & traversable)) * block
+    clipped = (r0, r1, c0, c1)
+    coarse = geodesic_distance(block_any(traversable, clipped, block),
+                               block_any(source & traversable, clipped, block)) * block
     out = np.full((h, w), np.inf)
     out[r0:r1, c0:c1] = np.repeat(np.repeat(coarse, block, axis=0), block, axis=1)[: r1 - r0, : c1 - c0]
     out[source & traversable] = 0.0
@@ -245,6 +245,7 @@ def random_frontier(frontiers: list[Frontier], rng: np.random.Generator) -> Fron
 
 __all__ = [
     "Frontier",
+    "explored_window",
     "extract_frontiers",
     "fill_small_pockets",
     "frontier_mask",

@@ -151,6 +151,16 @@ def _clip_window(window: Window, shape: tuple[int, int]) -> Window:
     return r0, r1, c0, c1
 
 
+def block_any(grid: np.ndarray, window: Window, block: int) -> np.ndarray:
+    """``grid[window]`` on ``block`` x ``block`` cell blocks, padded to whole blocks: a block is True where any
+    of its cells is (a traversable map keeps its one-cell passages open)."""
+    r0, r1, c0, c1 = window
+    nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
+    padded = np.zeros((nr * block, nc * block), bool)
+    padded[: r1 - r0, : c1 - c0] = grid[r0:r1, c0:c1]
+    return padded.reshape(nr, block, nc, block).any(axis=(1, 3))
+
+
 def _segment_clear(traversable: np.ndarray, a: tuple[int, int], b: tuple[int, int]) -> bool:
     # one sample per step along the major axis (a digital line), ties rounded the same way everywhere
     n = max(abs(b[0] - a[0]), abs(b[1] - a[1])) + 1
@@ -604,6 +614,7 @@ __all__ = [
     "PlanResult",
     "Planner",
     "agent_radius_cells",
+    "block_any",
     "descend",
     "dilate_mask",
     "disk_kernel",

@@ -31,7 +31,7 @@ import numpy as np
 from goalvlm.actions import Action
 from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
-from goalvlm.frontiers import Frontier, extract_frontiers, keep_candidates
+from goalvlm.frontiers import Frontier, explored_window, extract_frontiers, keep_candidates
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
 from goalvlm.language import head_noun, is_description
@@ -202,8 +202,7 @@ class NavigationAgent:
         self._last_proposal: Proposal | None = None
         self._waits = 0  # steps forward held back in a row by the team (CoordinationConfig.move_together_max_wait)
         self._wait_side = 1
-        # the planner's map the last frontiers were found on, and its explored box (for geodesic tours only)
-        self._last_traversable: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+        self._last_traversable: np.ndarray | None = None  # the planner's map of the last frontiers (geodesic tours)
         self._arrival_steps = 0
         self._second_pass = False
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
@@ -572,12 +571,8 @@ class NavigationAgent:
         trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
-        rows, cols = np.nonzero(explored) if self._tours_marched() else ((), ())
-        if len(rows):
-            margin = 10  # paths may skirt the explored box through unknown space, as extract_frontiers allows
-            window = (int(rows.min()) - margin, int(rows.max()) + margin + 1,
-                      int(cols.min()) - margin, int(cols.max()) + margin + 1)
-            self._last_traversable = (trav, window)
+        if self._tours_marched():
+            self._last_traversable = trav
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
         frontiers = self._offered(extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None,
                                                     self.res, max_candidates=0))
@@ -601,7 +596,7 @@ class NavigationAgent:
 
     def _tour_candidates(self, frontiers: list[Frontier], size: int) -> list[Frontier]:
         """The K candidates by priority, then the nearest of the others, up to ``size`` in all."""
-        kept = keep_candidates(frontiers, min(self.cfg.frontiers.max_candidates, size), keep_nearest=False)
+        kept = frontiers[: min(self.cfg.frontiers.max_candidates or size, size)]  # K = 0 means every frontier
         rest = sorted((f for f in frontiers if not any(f is k for k in kept)),
                       key=lambda f: (f.distance_m, -f.size, f.waypoint))
         return kept + rest[: max(size - len(kept), 0)]
@@ -618,8 +613,9 @@ class NavigationAgent:
         between = between_bound_m(points, start)
         if self.cfg.policy.tour_paths == "geodesic" and self._last_traversable is not None:
             # never below the bound (coarse blocks open passages a little wider than they are)
-            trav, window = self._last_traversable
-            marched = between_geodesic_m(trav, np.array([f.waypoint for f in frontiers]), self.res, window)
+            window = explored_window(self._fused[EXPLORED] > 0.5, self._agent_cell(), margin=10)
+            marched = between_geodesic_m(self._last_traversable, np.array([f.waypoint for f in frontiers]),
+                                         self.res, window)
             between = np.where(np.isfinite(marched), np.maximum(marched, between), between)
         latency = first_leg_latencies(start, between, weights)
         utilities = latency.min() / np.maximum(latency, 1e-9)
@@ -1022,8 +1018,7 @@ class Team:
         exploring = [a.state.mode == Mode.EXPLORE and a.projector.confirmed is None and a._memory_goal is None
                      for a in self.agents]
         small = self.agents[0].cfg.coordination.move_together_small_turns_only
-        turns = (Action.TURN_LEFT_S, Action.TURN_RIGHT_S) if small else (
-            Action.TURN_LEFT, Action.TURN_RIGHT, Action.TURN_LEFT_S, Action.TURN_RIGHT_S)
+        turns = (Action.TURN_LEFT_S, Action.TURN_RIGHT_S) if small else [a for a in Action if a.is_turn]
         turning = any(e and act in turns for e, act in zip(exploring, actions, strict=True))
         limit = self.agents[0].cfg.coordination.move_together_max_wait
         out = []

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from goalvlm.planning import geodesic_distance
+from goalvlm.planning import block_any, geodesic_distance
 
 MAX_TOUR_FRONTIERS = 10  # 2^10 x 10 states: a few ms; beyond that a tour is not worth its cost
 
@@ -86,10 +86,7 @@ def between_geodesic_m(traversable: np.ndarray, waypoints: np.ndarray, resolutio
     r0, c0 = min(max(r0, 0), int(pts[:, 0].min())), min(max(c0, 0), int(pts[:, 1].min()))
     r1 = max(min(r1, trav.shape[0]), int(pts[:, 0].max()) + 1)
     c1 = max(min(c1, trav.shape[1]), int(pts[:, 1].max()) + 1)
-    nr, nc = -(-(r1 - r0) // block), -(-(c1 - c0) // block)
-    padded = np.zeros((nr * block, nc * block), bool)
-    padded[: r1 - r0, : c1 - c0] = trav[r0:r1, c0:c1]
-    coarse = padded.reshape(nr, block, nc, block).any(axis=(1, 3))
+    coarse = block_any(trav, (r0, r1, c0, c1), block)
     cells = ((pts[:, 0] - r0) // block, (pts[:, 1] - c0) // block)
     coarse[cells] = True  # a waypoint is traversable by construction; its block must be a source
     n = len(pts)
