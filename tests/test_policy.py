@@ -543,20 +543,21 @@ def test_a_single_sighting_in_the_look_around_is_looked_at_again_until_confirmed
     assert not confirmed
 
 
+class ExactWords:
+    """A text encoder under which identical texts match and nothing else does."""
+
+    def __init__(self):
+        self.index: dict[str, int] = {}
+
+    def encode(self, texts):
+        out = np.zeros((len(texts), 16), np.float32)
+        for k, t in enumerate(texts):
+            out[k, self.index.setdefault(t, len(self.index))] = 1.0
+        return out
+
+
 def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
     from goalvlm.memory import ObjectMemory
-
-    class ExactWords:
-        """Identical texts match, nothing else does."""
-
-        def __init__(self):
-            self.index: dict[str, int] = {}
-
-        def encode(self, texts):
-            out = np.zeros((len(texts), 16), np.float32)
-            for k, t in enumerate(texts):
-                out[k, self.index.setdefault(t, len(self.index))] = 1.0
-            return out
 
     cfg = small_cfg()
     memory = ObjectMemory(ExactWords(), match_threshold=0.99)
@@ -575,6 +576,70 @@ def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
     agents[0].act()
     assert agents[0]._memory_goal is None and agents[0].state.mode == Mode.EXPLORE
     assert agents[0].state.memory_rejections == 0  # its teammate's rejection, not counted twice
+
+
+@pytest.mark.parametrize("single", [True, False])
+def test_only_the_agent_nearest_a_remembered_instance_walks_to_it(single):
+    from goalvlm.memory import ObjectMemory
+
+    cfg = small_cfg()
+    cfg.coordination.single_memory_approacher = single
+    cfg.policy.start_scan_turns = 0
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    entry = memory.add("refrigerator", 1.5, 1.5, 0.9)  # nothing there: the lead agent will reject it
+    world = BoxWorld(cfg, [(0.5, 1.2, 0.0), (-2.0, -1.0, 0.0)])  # agent 0 is nearer the entry
+    team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(2)])
+    team.start_subtask("refrigerator")
+    far_forward_while_lead = 0
+    for _ in range(120):
+        actions = team.step([world.observe(i)[0] for i in range(2)])
+        if not entry.rejected:
+            far_forward_while_lead += actions[1] == Action.FORWARD
+        else:
+            break
+        for i, a in enumerate(actions):
+            world.step(i, a)
+    assert entry.rejected  # agent 0 walked up, looked around and found nothing
+    assert team.agents[0].state.memory_rejections == 1
+    if single:
+        assert far_forward_while_lead == 0  # agent 1 looked around on the spot meanwhile
+        assert team.agents[1].hold_memory
+        team.step([world.observe(i)[0] for i in range(2)])
+        assert team.agents[1]._memory_goal is None and not team.agents[1].hold_memory  # freed: explores
+        assert team.agents[1].state.mode == Mode.EXPLORE
+    else:
+        assert far_forward_while_lead > 0  # both walked towards the same place
+
+
+def test_with_a_nearest_ratio_the_team_walks_to_the_nearest_plausible_remembered_instance():
+    from goalvlm.memory import ObjectMemory
+    from goalvlm.policy import nearest_entry
+
+    def lead(ratio, agents_xy):
+        cfg = small_cfg()
+        cfg.policy.memory_nearest_ratio = ratio
+        memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+        best = memory.add("refrigerator", 2.5, 1.5, 0.9)
+        near = memory.add("refrigerator", -1.0, 1.0, 0.8)  # 0.8 / 0.9 of the best
+        memory.add("refrigerator", -2.0, -0.2, 0.35)  # nearest of all, but an unlikely sighting
+        memory.add("sofa", -2.0, -1.0, 0.9)
+        world = BoxWorld(cfg, [(x, y, 0.0) for x, y in agents_xy])
+        team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(len(agents_xy))])
+        team.step([world.observe(i)[0] for i in range(len(agents_xy))])  # poses known
+        team.start_subtask("refrigerator")
+        return [a._memory_goal for a in team.agents], best, near
+
+    goals, best, near = lead(None, [(-2.0, -1.0), (2.0, 1.0)])
+    assert goals == [best, best]  # the best match, wherever the agents stand
+    goals, best, near = lead(0.9, [(-2.0, -1.0), (2.0, -1.5)])
+    assert goals == [best, best]  # the near one is ranked below 0.9 x the best
+    goals, best, near = lead(0.8, [(-2.0, -1.0), (2.0, -1.5)])
+    assert goals == [near, near]  # one lead for the team: the one nearest to any agent (agent 0)
+    goals, best, near = lead(0.8, [(2.0, 1.0)])
+    assert goals == [best]  # alone near the best one
+    assert nearest_entry([(0.0, 0.0), (3.0, 1.0)], [near, best]) is best  # nearest to any of the positions
+    with pytest.raises(ValueError):
+        nearest_entry([(0.0, 0.0)], [])
 
 
 class ConstantGateReasoner:

@@ -202,6 +202,11 @@ class PolicyConfig(_Section):
     # SPL sum -0.66) for +2.5 % agent steps/s with the sim detector: for slow detectors only
     landmark_every_steps: int = Field(1, ge=1)
     memory_match_threshold: float = 0.80
+    # which remembered instance to walk to: None, the best match (similarity x score); a ratio r, the one
+    # nearest to the team (straight line) of those ranked at least r x the best -- any instance of a category
+    # goal succeeds, so a nearer, almost as likely one saves the walk (description goals keep their ranking
+    # by the landmarks they name)
+    memory_nearest_ratio: float | None = Field(None, gt=0, le=1)
     # a description's remembered instances are ranked by the other labels it names seen within this radius
     # ("the lamp next to the bed": the lamp with a bed beside it)
     memory_relation_radius_m: float = Field(2.0, gt=0)
@@ -283,6 +288,11 @@ class CoordinationConfig(_Section):
     # once the goal is confirmed only the agent nearest to it walks there (the team's path length counts
     # each step some agent moves); the others turn on the spot, which keeps them looking
     single_approacher: bool = True
+    # the same for a remembered instance (GOAT chains: most later targets were seen on an earlier subtask, and
+    # every agent is handed the same best-matching memory entry): only the agent nearest to it walks there,
+    # the others look around on the spot until it is confirmed or rejected (a rejection frees them at once).
+    # Off, the teammate's walk towards the same place costs the team path whenever the lead agent turns.
+    single_memory_approacher: bool = False
     # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
     # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
     # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at

@@ -153,13 +153,17 @@ class ObjectMemory:
     def query(self, goal_text: str) -> list[MemoryEntry]:
         """Non-rejected entries whose label matches ``goal_text`` (similarity >= ``match_threshold``), best
         first by similarity * score."""
+        return [e for _, e in self.ranked(goal_text)]
+
+    def ranked(self, goal_text: str) -> list[tuple[float, MemoryEntry]]:
+        """``query`` with each entry's rank value (similarity * score)."""
         if not _normalise_label(goal_text):
             raise ValueError("goal text must be a non-empty string")
         sims = self.similarities(goal_text)
-        hits = [(sims[i] * e.score, e) for i, e in self._entries.items()
+        hits = [(float(sims[i] * e.score), e) for i, e in self._entries.items()
                 if not e.rejected and sims[i] >= self.match_threshold]
         hits.sort(key=lambda item: (-item[0], item[1].entry_id))
-        return [e for _, e in hits]
+        return hits
 
     def query_head_noun(self, goal_text: str) -> list[MemoryEntry]:
         """Entries whose label is the object a language description names: among the labels written out in

@@ -168,6 +168,7 @@ class NavigationAgent:
         self._steps_since_replan = 0
         self._no_frontier_steps = 0
         self._memory_goal: MemoryEntry | None = None
+        self.memory_candidates: list[MemoryEntry] = []  # this subtask's plausible remembered instances
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
         # where a description goal was detected without its head noun: usually the thing it is "on" or "next
@@ -177,6 +178,7 @@ class NavigationAgent:
         # set by the team: a teammate is nearer the shared confirmed goal, so this agent looks around instead
         # of walking (the team's path length counts every step any agent moves)
         self.hold_approach = False
+        self.hold_memory = False  # a teammate nearer the same remembered instance walks there
         self._lead_look_steps = 0
         # where this step's unconfirmed detection of the goal lies, and how many steps were spent looking
         # back at sightings in a row (a 30-degree turn moves most things out of a 42-degree view)
@@ -247,12 +249,19 @@ class NavigationAgent:
         self._approach_stall = 0
         self.exhausted = False
         self.subtask_path_m = 0.0
+        self.memory_candidates: list[MemoryEntry] = []
         if self.memory is not None and self.cfg.policy.use_memory:
-            matches = [m for m in self.memory.query(self.state.goal_text) if not m.rejected]
-            if not matches:
-                matches = self.memory.query_head_noun(self.state.goal_text)
-            if matches:
-                self._memory_goal = matches[0]
+            ranked = self.memory.ranked(self.state.goal_text)
+            ratio = self.cfg.policy.memory_nearest_ratio
+            if ranked:
+                floor = ratio * ranked[0][0] if ratio is not None else ranked[0][0]
+                self.memory_candidates = [e for v, e in ranked if v >= floor] if ratio is not None else [ranked[0][1]]
+            else:
+                self.memory_candidates = self.memory.query_head_noun(self.state.goal_text)[:1]
+            if self.memory_candidates:
+                self._memory_goal = self.memory_candidates[0]
+                if ratio is not None and self._pose is not None:
+                    self._memory_goal = nearest_entry([self._pose[:2]], self.memory_candidates)
                 self.state.memory_hits += 1
 
     # ------------------------------------------------------------------ phase 1
@@ -789,6 +798,9 @@ class NavigationAgent:
             self.state.goal_source = source
             self.state.goal_world = self._memory_goal.xy if memory else self._inspect
             arrival = self.cfg.policy.memory_arrival_radius_m if memory else self.cfg.policy.inspect_radius_m
+            if memory and self.hold_memory and near > arrival:
+                self.state.why = f"a teammate is nearer the remembered goal ({near:.2f} m from here): looking around"
+                return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
             if near <= arrival:
                 # the remembered instance (or what the description pointed at) should be in view now: look
                 # around until the detector confirms the goal
@@ -980,6 +992,14 @@ class Team:
     def start_subtask(self, goal_text: str) -> None:
         for a in self.agents:
             a.start_subtask(goal_text)
+        if self.agents[0].cfg.policy.memory_nearest_ratio is not None and len(self.agents) > 1:
+            # one lead for the team: the plausible remembered instance nearest to any agent (with
+            # single_memory_approacher, that agent walks there and the others look around)
+            seekers = [a for a in self.agents if a.memory_candidates and a._pose is not None]
+            if seekers:
+                entry = nearest_entry([a._pose[:2] for a in seekers], seekers[0].memory_candidates)
+                for a in seekers:
+                    a._memory_goal = entry
 
     def step(self, observations: list[AgentObservation]) -> list[Action]:
         if len(observations) != len(self.agents):
@@ -1031,16 +1051,31 @@ class Team:
         return out
 
     def _choose_approacher(self) -> None:
-        """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around."""
+        """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around. The
+        same, when ``single_memory_approacher`` is on, for each remembered instance several agents head for."""
+        coordination = self.agents[0].cfg.coordination
         claims = {}
+        leads: dict[int, dict[int, float]] = {}  # memory entry id -> agent id -> distance (cells)
         for a in self.agents:
             a.hold_approach = False
-            if a.projector.confirmed is not None and a._pose is not None:
+            a.hold_memory = False
+            if a._pose is None:
+                continue
+            if a.projector.confirmed is not None:
                 claims[a.agent_id] = goal_distance_cells(a._agent_rc(), a.projector.confirmed.cells)
+            elif a._memory_goal is not None and not a._memory_goal.rejected:
+                r, c = a.frame.world_to_rc(*a._memory_goal.xy)
+                rc = a._agent_rc()
+                leads.setdefault(a._memory_goal.entry_id, {})[a.agent_id] = math.hypot(r - rc[0], c - rc[1])
         lead = approacher(claims)
-        if self.agents[0].cfg.coordination.single_approacher and lead is not None:
+        if coordination.single_approacher and lead is not None:
             for a in self.agents:
                 a.hold_approach = a.agent_id in claims and a.agent_id != lead
+        if coordination.single_memory_approacher:
+            for holders in leads.values():
+                walker = approacher(holders)
+                for a in self.agents:
+                    a.hold_memory = a.hold_memory or (a.agent_id in holders and a.agent_id != walker)
 
     def _share_goal(self) -> None:
         confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
@@ -1072,6 +1107,13 @@ def goal_distance_cells(agent_rc: tuple[float, float], cells: tuple[np.ndarray, 
     if rows.size == 0:
         return math.inf
     return float(np.min(np.hypot(rows + 0.5 - agent_rc[0], cols + 0.5 - agent_rc[1])))
+
+
+def nearest_entry(positions: list, entries: list[MemoryEntry]) -> MemoryEntry:
+    """The entry nearest (straight line) to any of the world ``(x, y)`` positions; ties: the earlier entry."""
+    if not entries:
+        raise ValueError("no entries to choose from")
+    return min(entries, key=lambda e: min(math.hypot(e.x - p[0], e.y - p[1]) for p in positions))
 
 
 def approacher(claims: dict[int, float]) -> int | None:
