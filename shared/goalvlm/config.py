@@ -292,7 +292,9 @@ class CoordinationConfig(_Section):
     # every agent is handed the same best-matching memory entry): only the agent nearest to it walks there,
     # the others look around on the spot until it is confirmed or rejected (a rejection frees them at once).
     # Off, the teammate's walk towards the same place costs the team path whenever the lead agent turns.
-    single_memory_approacher: bool = False
+    # Against off, train 0-15 / 16-31 chains: goalvlm SR 0.784 -> 0.773 / 0.773 -> 0.794, SPL 0.328 -> 0.353 /
+    # 0.330 -> 0.357; nearest frontier 0.814 -> 0.794, 0.385 -> 0.409 on 0-15
+    single_memory_approacher: bool = True
     # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
     # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
     # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at
