@@ -205,7 +205,8 @@ class PolicyConfig(_Section):
     # which remembered instance to walk to: None, the best match (similarity x score); a ratio r, the one
     # nearest to the team (straight line) of those ranked at least r x the best -- any instance of a category
     # goal succeeds, so a nearer, almost as likely one saves the walk (description goals keep their ranking
-    # by the landmarks they name)
+    # by the landmarks they name). 0.8 against None (with single_memory_approacher), train 0-15 chains: goalvlm SR
+    # 0.773 -> 0.773, SPL 0.353 -> 0.363; nearest frontier 0.794 -> 0.794, 0.409 -> 0.396: noise-sized, not the default
     memory_nearest_ratio: float | None = Field(None, gt=0, le=1)
     # a description's remembered instances are ranked by the other labels it names seen within this radius
     # ("the lamp next to the bed": the lamp with a bed beside it)
