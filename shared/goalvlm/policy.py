@@ -249,15 +249,16 @@ class NavigationAgent:
         self._approach_stall = 0
         self.exhausted = False
         self.subtask_path_m = 0.0
-        self.memory_candidates: list[MemoryEntry] = []
+        self.memory_candidates = []
         if self.memory is not None and self.cfg.policy.use_memory:
             ranked = self.memory.ranked(self.state.goal_text)
             ratio = self.cfg.policy.memory_nearest_ratio
-            if ranked:
-                floor = ratio * ranked[0][0] if ratio is not None else ranked[0][0]
-                self.memory_candidates = [e for v, e in ranked if v >= floor] if ratio is not None else [ranked[0][1]]
-            else:
+            if not ranked:
                 self.memory_candidates = self.memory.query_head_noun(self.state.goal_text)[:1]
+            elif ratio is None:
+                self.memory_candidates = [ranked[0][1]]
+            else:
+                self.memory_candidates = [e for v, e in ranked if v >= ratio * ranked[0][0]]
             if self.memory_candidates:
                 self._memory_goal = self.memory_candidates[0]
                 if ratio is not None and self._pose is not None:
@@ -1055,7 +1056,7 @@ class Team:
         same, when ``single_memory_approacher`` is on, for each remembered instance several agents head for."""
         coordination = self.agents[0].cfg.coordination
         claims = {}
-        leads: dict[int, dict[int, float]] = {}  # memory entry id -> agent id -> distance (cells)
+        leads: dict[int, dict[int, float]] = {}  # memory entry id -> agent id -> distance (m)
         for a in self.agents:
             a.hold_approach = False
             a.hold_memory = False
@@ -1063,19 +1064,17 @@ class Team:
                 continue
             if a.projector.confirmed is not None:
                 claims[a.agent_id] = goal_distance_cells(a._agent_rc(), a.projector.confirmed.cells)
-            elif a._memory_goal is not None and not a._memory_goal.rejected:
-                r, c = a.frame.world_to_rc(*a._memory_goal.xy)
-                rc = a._agent_rc()
-                leads.setdefault(a._memory_goal.entry_id, {})[a.agent_id] = math.hypot(r - rc[0], c - rc[1])
+            elif coordination.single_memory_approacher and a._memory_goal is not None and not a._memory_goal.rejected:
+                entry = a._memory_goal
+                away = math.hypot(entry.x - a._pose[0], entry.y - a._pose[1])
+                leads.setdefault(entry.entry_id, {})[a.agent_id] = away
         lead = approacher(claims)
         if coordination.single_approacher and lead is not None:
             for a in self.agents:
                 a.hold_approach = a.agent_id in claims and a.agent_id != lead
-        if coordination.single_memory_approacher:
-            for holders in leads.values():
-                walker = approacher(holders)
-                for a in self.agents:
-                    a.hold_memory = a.hold_memory or (a.agent_id in holders and a.agent_id != walker)
+        walkers = {approacher(holders) for holders in leads.values()}
+        for a in self.agents:
+            a.hold_memory = any(a.agent_id in holders for holders in leads.values()) and a.agent_id not in walkers
 
     def _share_goal(self) -> None:
         confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
