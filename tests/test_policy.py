@@ -665,3 +665,42 @@ def test_the_value_map_paints_the_reasoners_gate_or_only_the_detectors_goal_scor
     weak = Detection(prompt="refrigerator", score=0.3, box=(0, 0, 4, 4), mask=np.ones((4, 4), bool))
     assert agent._step_confidence(weak) == pytest.approx(expected)
     assert agent._step_confidence(None) == pytest.approx(0.9 if confidence == "gate" else 0.0)
+
+
+def test_an_agent_steps_forward_with_a_teammate_instead_of_a_correction_that_can_wait():
+    def walk(step_with):
+        cfg = small_cfg()
+        cfg.coordination.step_with_teammates = step_with
+        goal_id = len(world_boxes())
+        world = BoxWorld(cfg, [(-2.0, -1.0, 0.0), (-2.0, -0.4, 0.0)])
+        detectors = [GoalBoxDetector(goal_id) for _ in range(2)]
+        team = Team([NavigationAgent(cfg, i, detector=detectors[i]) for i in range(2)])
+        team.start_subtask("refrigerator")
+        joined = alone = 0  # steps taken with a teammate; steps where one agent alone stepped forward
+        actions = []
+        for _ in range(300):
+            observations = []
+            for i, det in enumerate(detectors):
+                obs, det.ids = world.observe(i)
+                observations.append(obs)
+            actions = team.step(observations)
+            if Action.STOP in actions:
+                break
+            alone += actions.count(Action.FORWARD) == 1
+            for i, a in enumerate(actions):
+                before = world.poses[i]
+                world.step(i, a)
+                if team.agents[i].state.why.startswith("stepping with a teammate"):
+                    joined += 1
+                    assert a == Action.FORWARD and Action.FORWARD in actions[:i] + actions[i + 1:]
+                    assert world.poses[i][:2] != before[:2]  # the straight step was clear: it moved
+        assert Action.STOP in actions
+        x, y, _ = world.poses[actions.index(Action.STOP)]
+        assert dist_to_goal(x, y) <= cfg.goal.success_radius_m
+        return joined, alone
+
+    joined_off, alone_off = walk(None)
+    joined_on, alone_on = walk(0.5)
+    assert joined_off == 0 and joined_on > 0
+    # every step where only one agent moves costs the team's path a full step: there are fewer of them
+    assert alone_on < alone_off

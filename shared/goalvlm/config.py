@@ -305,6 +305,10 @@ class CoordinationConfig(_Section):
     # around in bursts of 30-degree turns); with move_together_small_turns_only 0.773 / 0.340 (overhead
     # 1.39). Not the default: the gain is noise-sized, and it changes every policy's rows (nearest frontier's)
     move_together_max_wait: int = Field(0, ge=0)
+    # the other way round: an agent about to make a heading correction while a teammate steps forward steps
+    # forward too, when a straight step still brings it at least this share of a step nearer its goal on the
+    # plan's distance field (None: off); the correction is made on a later step, for free in path length
+    step_with_teammates: float | None = Field(None, gt=0.0, le=1.0)
     # wait only for a teammate's 10-degree turn (a correction: it walks on next step), not a 30-degree one
     # (it looks around, and keeps turning)
     move_together_small_turns_only: bool = False

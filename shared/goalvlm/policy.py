@@ -204,6 +204,7 @@ class NavigationAgent:
         self._last_proposal: Proposal | None = None
         self._waits = 0  # steps forward held back in a row by the team (CoordinationConfig.move_together_max_wait)
         self._wait_side = 1
+        self._steered = False  # this step's action is the controller's, heading for a plan's short-term goal
         self._last_traversable: np.ndarray | None = None  # the planner's map of the last frontiers (geodesic tours)
         self._arrival_steps = 0
         self._second_pass = False
@@ -716,6 +717,7 @@ class NavigationAgent:
         visited = self._trail()
         rc = self._agent_rc()
         self.controller.update(rc, self._pose[2])
+        self._steered = False
         approach = self._approach_target()
         if approach is not None and (approach[0] == "detector" or self._scan_left == 0):
             # a remembered instance waits for the look-around: turning is free in path length and often
@@ -730,7 +732,9 @@ class NavigationAgent:
         else:
             action = self._explore(obstacle, visited, rc)
         if action in (Action.TURN_LEFT, Action.TURN_RIGHT):
-            action = self._glance(rc) or action
+            glance = self._glance(rc)
+            if glance is not None:
+                action, self._steered = glance, False
         self.state.last_action = action
         if action == Action.STOP:
             self.state.mode = Mode.STOP
@@ -746,6 +750,24 @@ class NavigationAgent:
         self.state.last_action = action
         self.state.why = "waiting for a teammate to turn: " + self.state.why
         return self.controller.record_turn(action, self._agent_rc(), self._pose[2])
+
+    def step_along(self, min_progress: float) -> bool:
+        """Take the step forward now instead of this step's heading correction, when a straight step still
+        brings the agent at least ``min_progress`` of a step nearer its goal on the plan's distance field
+        (``CoordinationConfig.step_with_teammates``: the team calls it while a teammate steps forward anyway).
+        True when the action became FORWARD."""
+        action = self.state.last_action
+        if not self._steered or action is None or not action.is_turn \
+                or not self.controller.status.reason.startswith("bearing"):
+            return False
+        step_cells = self.cfg.planning.forward_step_m / self.res
+        rc, heading = self._agent_rc(), self._pose[2]
+        gain = self.planner.step_progress(rc, heading, step_cells)
+        if gain is None or gain < min_progress * step_cells:
+            return False
+        self.state.last_action = self.controller.record_forward(rc, heading)
+        self.state.why = "stepping with a teammate: " + self.state.why
+        return True
 
     def _glance(self, rc: tuple[float, float]) -> Action | None:
         """Instead of a 30-degree turn, look again at a detection of the goal that is not confirmed yet: a
@@ -856,6 +878,7 @@ class NavigationAgent:
             self._drop_lead(source, rejected=False)
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
+        self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
 
     def _stop_radius(self) -> float:
@@ -930,6 +953,7 @@ class NavigationAgent:
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         self.state.why = (f"explore frontier {target.frontier_id} (U={self._target_utility:.2f}, "
                           f"path {plan.distance_m:.1f} m)")
+        self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
 
     # ------------------------------------------------------------------ helpers
@@ -1031,6 +1055,12 @@ class Team:
         actions = [a.act(self.fused) for a in self.agents]
         if len(self.agents) > 1 and self.agents[0].cfg.coordination.move_together_max_wait > 0:
             actions = self._move_together(actions)
+        step_with = self.agents[0].cfg.coordination.step_with_teammates
+        if len(self.agents) > 1 and step_with is not None and Action.FORWARD in actions:
+            # the team's path counts each step some agent moves once: a teammate's step forward makes this
+            # agent's free, so a correction turn that can wait does (it is made on a later step)
+            actions = [Action.FORWARD if act.is_turn and agent.step_along(step_with) else act
+                       for agent, act in zip(self.agents, actions, strict=True)]
         return actions
 
     def _move_together(self, actions: list[Action]) -> list[Action]:
