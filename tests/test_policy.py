@@ -611,6 +611,39 @@ def test_only_the_agent_nearest_a_remembered_instance_walks_to_it(single):
         assert far_forward_while_lead > 0  # both walked towards the same place
 
 
+def test_an_agent_held_back_from_a_remembered_instance_can_explore_in_step_with_the_walking_teammate():
+    from goalvlm.memory import ObjectMemory
+
+    cfg = small_cfg()
+    cfg.coordination.held_explore_in_step = True
+    cfg.policy.start_scan_turns = 0
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    entry = memory.add("refrigerator", 2.5, 1.5, 0.9)  # nothing there: the lead agent will reject it
+    world = BoxWorld(cfg, [(-0.8, 1.2, 0.0), (-2.0, -1.0, 0.0)])  # agent 0 is nearer the entry
+    team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(2)])
+    team.start_subtask("refrigerator")
+    held_forwards = held_steps = 0
+    start = world.poses[1]
+    for _ in range(150):
+        actions = team.step([world.observe(i)[0] for i in range(2)])
+        if entry.rejected:
+            break
+        if team.agents[1].hold_memory:
+            held_steps += 1
+            assert team.agents[1].state.mode == Mode.EXPLORE and "in step" in team.agents[1].state.why \
+                or "walking teammate" in team.agents[1].state.why
+            if actions[1] == Action.FORWARD:
+                held_forwards += 1
+                assert actions[0] == Action.FORWARD  # only in the lead's steps forward: free in team path
+        for i, a in enumerate(actions):
+            world.step(i, a)
+    assert entry.rejected and team.agents[0].state.memory_rejections == 1
+    assert held_steps > 0 and held_forwards > 0  # it explored meanwhile, instead of turning on the spot
+    assert math.dist(world.poses[1][:2], start[:2]) > 0.5
+    assert team.agents[1]._memory_goal is None  # freed by the rejection, in the same step
+    assert "walking teammate" not in team.agents[1].state.why
+
+
 def test_with_a_nearest_ratio_the_team_walks_to_the_nearest_plausible_remembered_instance():
     from goalvlm.memory import ObjectMemory
     from goalvlm.policy import nearest_entry

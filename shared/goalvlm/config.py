@@ -296,6 +296,10 @@ class CoordinationConfig(_Section):
     # Against off, train 0-15 / 16-31 chains: goalvlm SR 0.784 -> 0.773 / 0.773 -> 0.794, SPL 0.328 -> 0.353 /
     # 0.330 -> 0.357; nearest frontier 0.814 -> 0.794, 0.385 -> 0.409 on 0-15
     single_memory_approacher: bool = True
+    # an agent held back from a remembered instance explores instead of looking around, stepping forward only
+    # in the steps the walking teammate steps forward too (free in team path length; a wrong lead then costs
+    # the team less search)
+    held_explore_in_step: bool = False
     # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
     # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
     # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at

@@ -492,7 +492,10 @@ class NavigationAgent:
         return self._target
 
     def needs_frontier(self) -> bool:
-        if self.state.mode != Mode.EXPLORE or self._approach_target() is not None or self._scan_left > 0:
+        approach = self._approach_target()
+        if approach is not None and not self._explores_while_held(approach[0]):
+            return False
+        if self._scan_left > 0 or (approach is None and self.state.mode != Mode.EXPLORE):
             return False
         if self._target is None:
             return True
@@ -740,7 +743,7 @@ class NavigationAgent:
             self.state.mode = Mode.STOP
         return action
 
-    def wait_a_step(self) -> Action:
+    def wait_a_step(self, why: str = "waiting for a teammate to turn") -> Action:
         """A 10-degree turn in place of the step forward ``act`` chose (the team holds this agent back), to
         alternating sides so waits do not add up to a turn; the controller is told, so the step forward it
         expected is not taken for a bump."""
@@ -748,7 +751,7 @@ class NavigationAgent:
         self._wait_side = -self._wait_side
         action = Action.TURN_LEFT_S if self._wait_side > 0 else Action.TURN_RIGHT_S
         self.state.last_action = action
-        self.state.why = "waiting for a teammate to turn: " + self.state.why
+        self.state.why = f"{why}: {self.state.why}"
         return self.controller.record_turn(action, self._agent_rc(), self._pose[2])
 
     def step_along(self, min_progress: float) -> bool:
@@ -822,6 +825,11 @@ class NavigationAgent:
             self.state.goal_world = self._memory_goal.xy if memory else self._inspect
             arrival = self.cfg.policy.memory_arrival_radius_m if memory else self.cfg.policy.inspect_radius_m
             if memory and self.hold_memory and near > arrival:
+                if self._explores_while_held(source):
+                    action = self._explore(obstacle, visited, rc)
+                    self.state.why = "a teammate is nearer the remembered goal: exploring in step with it; " \
+                                     + self.state.why
+                    return action
                 self.state.why = f"a teammate is nearer the remembered goal ({near:.2f} m from here): looking around"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
             if near <= arrival:
@@ -880,6 +888,11 @@ class NavigationAgent:
             return self._explore(obstacle, visited, rc)
         self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    def _explores_while_held(self, source: str) -> bool:
+        """Held back from a remembered instance a teammate is nearer (``single_memory_approacher``), the agent
+        explores instead of looking around when ``CoordinationConfig.held_explore_in_step`` is on."""
+        return source == "memory" and self.hold_memory and self.cfg.coordination.held_explore_in_step
 
     def _stop_radius(self) -> float:
         """How close to a confirmed goal is close enough: wider while the agent has hardly walked yet
@@ -1048,11 +1061,13 @@ class Team:
             a._team_bodies = bodies
         # a goal confirmed by one agent is known to all (shared fused map and memory)
         self._share_goal()
+        self._choose_approacher()  # before allocation: an agent held back from a memory lead may explore
         needing = [a for a in self.agents if a.needs_frontier()]
         if needing:
             self._allocate(needing)
-        self._choose_approacher()
         actions = [a.act(self.fused) for a in self.agents]
+        if self.agents[0].cfg.coordination.held_explore_in_step:
+            actions = self._held_in_step(actions)
         if len(self.agents) > 1 and self.agents[0].cfg.coordination.move_together_max_wait > 0:
             actions = self._move_together(actions)
         step_with = self.agents[0].cfg.coordination.step_with_teammates
@@ -1062,6 +1077,20 @@ class Team:
             actions = [Action.FORWARD if act.is_turn and agent.step_along(step_with) else act
                        for agent, act in zip(self.agents, actions, strict=True)]
         return actions
+
+    def _held_in_step(self, actions: list[Action]) -> list[Action]:
+        """An agent exploring while held back from a memory lead steps forward only when a teammate that is
+        not held steps forward too (the team's path counts that step once): otherwise it waits with a small
+        turn. Its exploration is free in path length, and covers ground in case the lead is wrong."""
+        free_steps = any(act == Action.FORWARD and not a.hold_memory for a, act in zip(self.agents, actions,
+                                                                                        strict=True))
+        out = []
+        for agent, action in zip(self.agents, actions, strict=True):
+            held = agent.hold_memory and agent._memory_goal is not None  # not if freed on this very step
+            if action == Action.FORWARD and held and agent.state.mode == Mode.EXPLORE and not free_steps:
+                action = agent.wait_a_step("waiting for the walking teammate's step forward")
+            out.append(action)
+        return out
 
     def _move_together(self, actions: list[Action]) -> list[Action]:
         """Hold back exploring agents' steps forward by a small turn while an exploring teammate turns (see
