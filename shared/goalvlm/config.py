@@ -298,7 +298,9 @@ class CoordinationConfig(_Section):
     single_memory_approacher: bool = True
     # an agent held back from a remembered instance explores instead of looking around, stepping forward only
     # in the steps the walking teammate steps forward too (free in team path length; a wrong lead then costs
-    # the team less search)
+    # the team less search). Against off, train 0-15 chains: goalvlm SR 0.773 -> 0.753, SPL 0.353 -> 0.363;
+    # nearest frontier 0.794 -> 0.804, 0.409 -> 0.392 (paired first differing subtasks +1 / -2 and +1 / -1):
+    # the SR the hold costs on val is not won back this way; not the default
     held_explore_in_step: bool = False
     # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
     # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
@@ -311,7 +313,12 @@ class CoordinationConfig(_Section):
     move_together_max_wait: int = Field(0, ge=0)
     # the other way round: an agent about to make a heading correction while a teammate steps forward steps
     # forward too, when a straight step still brings it at least this share of a step nearer its goal on the
-    # plan's distance field (None: off); the correction is made on a later step, for free in path length
+    # plan's distance field (None: off); the correction is made on a later step, for free in path length.
+    # Against off, train 0-15 chains (goalvlm 0.773 / 0.353, nearest frontier 0.794 / 0.409): 0.5 (up to ~60
+    # degrees off the plan) goalvlm SR 0.680, SPL 0.328, nearest frontier 0.804 / 0.365 (path overhead 1.39 ->
+    # 1.27, but an agent walking askew looks askew: its camera faces explored space, not the frontier); 0.9
+    # (~25 degrees) goalvlm 0.814 / 0.381, nearest frontier 0.794 / 0.357. Paired first differing subtasks
+    # +2 / -4 and +3 / -2 successes at 0.9: no gain that holds, not the default
     step_with_teammates: float | None = Field(None, gt=0.0, le=1.0)
     # wait only for a teammate's 10-degree turn (a correction: it walks on next step), not a 30-degree one
     # (it looks around, and keeps turning)
