@@ -211,6 +211,10 @@ class PolicyConfig(_Section):
     # a description's remembered instances are ranked by the other labels it names seen within this radius
     # ("the lamp next to the bed": the lamp with a bed beside it)
     memory_relation_radius_m: float = Field(2.0, gt=0)
+    # among remembered instances of a description's head noun that the named labels rank alike, walk to the
+    # one whose place the reasoner rates best (asked as for frontiers, with the labels remembered near each;
+    # goalvlm with reasoning only), not to the best-scored detection: the detector scored the head noun alone
+    memory_reasoner_rank: bool = False
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up

@@ -171,6 +171,10 @@ class ObjectMemory:
         refrigerator, not washing machine). Best first by how many of the other labels the description names
         have an entry within ``relation_radius_m`` ("the gold ceiling light next to the bed": the ceiling light
         with a bed beside it, of the eight seen), then by score. Approach then confirms or rejects them."""
+        return [e for _, e in self.head_noun_ranked(goal_text)]
+
+    def head_noun_ranked(self, goal_text: str) -> list[tuple[int, MemoryEntry]]:
+        """``query_head_noun`` with each entry's support (how many of the other named labels are near it)."""
         text = f" {_normalise_label(goal_text)} "
         positions = {}
         for e in self._entries.values():
@@ -189,8 +193,9 @@ class ObjectMemory:
             return len({m.label for m in landmarks
                         if math.hypot(m.x - entry.x, m.y - entry.y) <= self.relation_radius_m})
 
-        hits.sort(key=lambda e: (-support(e), -e.score, e.entry_id))
-        return hits
+        ranked = [(support(e), e) for e in hits]
+        ranked.sort(key=lambda item: (-item[0], -item[1].score, item[1].entry_id))
+        return ranked
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:
         """The approach to this entry did not confirm the goal: never offer it again."""

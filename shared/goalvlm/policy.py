@@ -255,7 +255,8 @@ class NavigationAgent:
             ranked = self.memory.ranked(self.state.goal_text)
             ratio = self.cfg.policy.memory_nearest_ratio
             if not ranked:
-                self.memory_candidates = self.memory.query_head_noun(self.state.goal_text)[:1]
+                heads = self.memory.head_noun_ranked(self.state.goal_text)
+                self.memory_candidates = self._description_leads(heads)[:1]
             elif ratio is None:
                 self.memory_candidates = [ranked[0][1]]
             else:
@@ -265,6 +266,40 @@ class NavigationAgent:
                 if ratio is not None and self._pose is not None:
                     self._memory_goal = nearest_entry([self._pose[:2]], self.memory_candidates)
                 self.state.memory_hits += 1
+
+    def _description_leads(self, ranked: list[tuple[int, MemoryEntry]]) -> list[MemoryEntry]:
+        """The remembered instances of a description's head noun, best first: by how many of the labels it
+        names are near each (``ObjectMemory.head_noun_ranked``), then -- with ``policy.memory_reasoner_rank``
+        -- by the reasoner's judgement of the place, as for frontiers (its landmarks: "in the bedroom", "on
+        the bookshelf"), else by detection score. The detector scores the head noun alone, so among several
+        instances it cannot say which one the description means; the surroundings can."""
+        entries = [e for _, e in ranked]
+        p = self.cfg.policy
+        tied = sum(1 for support, _ in ranked if ranked and support == ranked[0][0])
+        if not (p.memory_reasoner_rank and p.use_reasoning and self.reasoner is not None and self._pose is not None
+                and tied > 1):  # one instance leads on the named labels: nothing to break
+            return entries
+        scores = self._place_scores(entries)
+        if scores is None:
+            return entries
+        order = sorted(range(len(ranked)), key=lambda i: (-ranked[i][0], -scores[i], entries[i].entry_id))
+        return [entries[i] for i in order]
+
+    def _place_scores(self, entries: list[MemoryEntry]) -> list[float] | None:
+        """The reasoner's score for each remembered instance's place, asked as it is asked about frontiers."""
+        x, y, th = self._pose
+        radius = self.cfg.policy.landmark_radius_m
+        queries = [FrontierQuery(e.entry_id, math.hypot(e.x - x, e.y - y),
+                                 float(wrap_angle(math.atan2(e.y - y, e.x - x) - th)),
+                                 self.memory.labels_near(e.x, e.y, radius)) for e in entries]
+        try:
+            result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=queries,
+                                                        visible_labels=self._visible_labels))
+        except BackendUnavailable as exc:
+            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+            return None
+        scores = [float(result.frontier_scores.get(e.entry_id, 0.0)) for e in entries]
+        return scores if all(math.isfinite(v) for v in scores) else None
 
     # ------------------------------------------------------------------ phase 1
     def perceive(self, obs: AgentObservation) -> None:
