@@ -737,3 +737,27 @@ def test_an_agent_steps_forward_with_a_teammate_instead_of_a_correction_that_can
     assert joined_off == 0 and joined_on > 0
     # every step where only one agent moves costs the team's path a full step: there are fewer of them
     assert alone_on < alone_off
+
+
+@pytest.mark.parametrize("reasoner_rank", [False, True])
+def test_the_reasoner_picks_which_remembered_instance_a_description_means_by_its_place(reasoner_rank):
+    from goalvlm.backends.prior import PriorReasoner
+    from goalvlm.memory import ObjectMemory
+    from goalvlm.text import get_text_encoder
+
+    cfg = small_cfg("goalvlm")
+    cfg.policy.memory_reasoner_rank = reasoner_rank
+    memory = ObjectMemory(get_text_encoder())
+    kitchen_book = memory.add("book", 2.0, -1.5, 0.95)  # the better detection, beside a stove and a fridge
+    bedroom_book = memory.add("book", -2.0, 1.5, 0.70)
+    for label, x, y in [("bookshelf", 2.5, -1.5), ("stove", 1.5, -1.0), ("refrigerator", 2.5, -1.0),
+                        ("bookshelf", -2.5, 1.5), ("bed", -1.5, 1.0), ("nightstand", -2.5, 1.0)]:
+        memory.add(label, x, y, 0.9)
+    world = BoxWorld(cfg, [(0.0, 0.0, 0.0)])
+    agent = NavigationAgent(cfg, 0, memory=memory, reasoner=PriorReasoner())
+    agent.start_subtask("chair")
+    agent.perceive(world.observe(0)[0])  # a pose to ask from
+    agent.start_subtask("the yellow book on the bookshelf in the bedroom")
+    # both books have a bookshelf beside them: the named labels do not decide
+    assert [s for s, _ in memory.head_noun_ranked("the yellow book on the bookshelf in the bedroom")] == [1, 1]
+    assert agent._memory_goal is (bedroom_book if reasoner_rank else kitchen_book)
