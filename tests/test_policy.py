@@ -761,3 +761,34 @@ def test_the_reasoner_picks_which_remembered_instance_a_description_means_by_its
     # both books have a bookshelf beside them: the named labels do not decide
     assert [s for s, _ in memory.head_noun_ranked("the yellow book on the bookshelf in the bedroom")] == [1, 1]
     assert agent._memory_goal is (bedroom_book if reasoner_rank else kitchen_book)
+
+
+@pytest.mark.parametrize("max_leads", [1, 2])
+def test_after_a_rejected_remembered_instance_the_next_one_is_walked_to_up_to_memory_max_leads(max_leads):
+    from goalvlm.memory import ObjectMemory
+
+    cfg = small_cfg()
+    cfg.policy.start_scan_turns = 0
+    cfg.policy.memory_max_leads = max_leads
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    first = memory.add("refrigerator", -1.0, 1.2, 0.9)  # neither place holds the goal (no detector here)
+    second = memory.add("refrigerator", -2.2, 1.4, 0.8)
+    world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
+    agent = NavigationAgent(cfg, 0, memory=memory)
+    agent.start_subtask("refrigerator")
+    assert agent._memory_goal is first
+    leads = []
+    for _ in range(200):
+        agent.perceive(world.observe(0)[0])
+        world.step(0, agent.act())
+        if agent._memory_goal is not None and (not leads or leads[-1] is not agent._memory_goal):
+            leads.append(agent._memory_goal)
+        if second.rejected or (first.rejected and agent._memory_goal is None):
+            break
+    assert first.rejected
+    if max_leads == 1:
+        assert leads == [first] and not second.rejected and agent.state.mode == Mode.EXPLORE
+    else:
+        assert leads == [first, second] and second.rejected
+    assert agent.state.memory_rejections == max_leads
+    assert agent.state.memory_hits == 1  # one subtask that started with a remembered instance

@@ -215,6 +215,9 @@ class PolicyConfig(_Section):
     # one whose place the reasoner rates best (asked as for frontiers, with the labels remembered near each;
     # goalvlm with reasoning only), not to the best-scored detection: the detector scored the head noun alone
     memory_reasoner_rank: bool = False
+    # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
+    # to the next best one not yet dropped, up to this many in all (1: explore after the first)
+    memory_max_leads: int = Field(1, ge=1)
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up

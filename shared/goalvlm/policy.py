@@ -169,6 +169,8 @@ class NavigationAgent:
         self._no_frontier_steps = 0
         self._memory_goal: MemoryEntry | None = None
         self.memory_candidates: list[MemoryEntry] = []  # this subtask's plausible remembered instances
+        self._leads_taken = 0  # remembered instances walked to in this subtask (policy.memory_max_leads)
+        self._leads_dropped: set[int] = set()  # entry ids rejected or found unreachable in this subtask
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
         # where a description goal was detected without its head noun: usually the thing it is "on" or "next
@@ -237,6 +239,8 @@ class NavigationAgent:
         self._no_frontier_steps = 0
         self._memory_goal = None
         self._lead_look_steps = 0
+        self._leads_taken = 0
+        self._leads_dropped.clear()
         self._inspect = None
         self._inspected = []
         self._blacklist = []
@@ -250,22 +254,31 @@ class NavigationAgent:
         self._approach_stall = 0
         self.exhausted = False
         self.subtask_path_m = 0.0
+        if self._choose_memory_lead():
+            self.state.memory_hits += 1
+
+    def _choose_memory_lead(self) -> bool:
+        """Set ``_memory_goal`` to the best remembered instance of the goal not dropped in this subtask."""
         self.memory_candidates = []
-        if self.memory is not None and self.cfg.policy.use_memory:
-            ranked = self.memory.ranked(self.state.goal_text)
-            ratio = self.cfg.policy.memory_nearest_ratio
-            if not ranked:
-                heads = self.memory.head_noun_ranked(self.state.goal_text)
-                self.memory_candidates = self._description_leads(heads)[:1]
-            elif ratio is None:
-                self.memory_candidates = [ranked[0][1]]
-            else:
-                self.memory_candidates = [e for v, e in ranked if v >= ratio * ranked[0][0]]
-            if self.memory_candidates:
-                self._memory_goal = self.memory_candidates[0]
-                if ratio is not None and self._pose is not None:
-                    self._memory_goal = nearest_entry([self._pose[:2]], self.memory_candidates)
-                self.state.memory_hits += 1
+        if self.memory is None or not self.cfg.policy.use_memory:
+            return False
+        ranked = [(v, e) for v, e in self.memory.ranked(self.state.goal_text) if e.entry_id not in self._leads_dropped]
+        ratio = self.cfg.policy.memory_nearest_ratio
+        if not ranked:
+            heads = [(s, e) for s, e in self.memory.head_noun_ranked(self.state.goal_text)
+                     if e.entry_id not in self._leads_dropped]
+            self.memory_candidates = self._description_leads(heads)[:1]
+        elif ratio is None:
+            self.memory_candidates = [ranked[0][1]]
+        else:
+            self.memory_candidates = [e for v, e in ranked if v >= ratio * ranked[0][0]]
+        if not self.memory_candidates:
+            return False
+        self._memory_goal = self.memory_candidates[0]
+        if ratio is not None and self._pose is not None:
+            self._memory_goal = nearest_entry([self._pose[:2]], self.memory_candidates)
+        self._leads_taken += 1
+        return True
 
     def _description_leads(self, ranked: list[tuple[int, MemoryEntry]]) -> list[MemoryEntry]:
         """The remembered instances of a description's head noun, best first: by how many of the labels it
@@ -961,14 +974,17 @@ class NavigationAgent:
 
     def _drop_lead(self, source: str, rejected: bool) -> None:
         """Give up the remembered instance or the description's pointer being approached."""
+        self._lead_look_steps = 0
         if source == "memory":
             if rejected:
                 self.memory.mark_rejected(self._memory_goal)
                 self.state.memory_rejections += 1
+            self._leads_dropped.add(self._memory_goal.entry_id)
             self._memory_goal = None
+            if self._leads_taken < self.cfg.policy.memory_max_leads:
+                self._choose_memory_lead()  # the next remembered instance, if any
         else:
             self._inspect = None
-        self._lead_look_steps = 0
 
     def _explore(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
         self.state.mode = Mode.EXPLORE
