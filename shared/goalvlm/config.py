@@ -213,7 +213,9 @@ class PolicyConfig(_Section):
     memory_relation_radius_m: float = Field(2.0, gt=0)
     # among remembered instances of a description's head noun that the named labels rank alike, walk to the
     # one whose place the reasoner rates best (asked as for frontiers, with the labels remembered near each;
-    # goalvlm with reasoning only), not to the best-scored detection: the detector scored the head noun alone
+    # goalvlm with reasoning only), not to the best-scored detection: the detector scored the head noun alone.
+    # Against off, train 0-15 / 16-31 chains: SR 0.773 -> 0.763 / 0.794 -> 0.732, SPL 0.353 -> 0.356 / 0.357 ->
+    # 0.328 (paired first differing subtasks +1 / -0, SPL sum +0.22 / +0 / -3, -0.40): not the default
     memory_reasoner_rank: bool = False
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
     # to the next best one not yet dropped, up to this many in all (1: explore after the first)
