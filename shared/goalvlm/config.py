@@ -218,8 +218,11 @@ class PolicyConfig(_Section):
     # 0.328 (paired first differing subtasks +1 / -0, SPL sum +0.22 / +0 / -3, -0.40): not the default
     memory_reasoner_rank: bool = False
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
-    # to the next best one not yet dropped, up to this many in all (1: explore after the first)
-    memory_max_leads: int = Field(1, ge=1)
+    # to the next best one not yet dropped, up to this many in all (1: explore after the first; a wrong lead
+    # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, README). 3
+    # against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398 (paired whole chains SPL
+    # +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
+    memory_max_leads: int = Field(3, ge=1)
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up
