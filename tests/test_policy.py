@@ -111,6 +111,15 @@ def run(cfg: GoalVLMConfig, n_agents: int, detector_factory, max_steps: int = 30
     return world, agents, max_steps, None
 
 
+def observe_all(world: BoxWorld, detectors: list[GoalBoxDetector]) -> list[AgentObservation]:
+    """One observation per agent, each oracle detector told what its agent's pixels show."""
+    observations = []
+    for i, det in enumerate(detectors):
+        obs, det.ids = world.observe(i)
+        observations.append(obs)
+    return observations
+
+
 def dist_to_goal(x: float, y: float) -> float:
     dx = max(GOAL.lo[0] - x, 0.0, x - GOAL.hi[0])
     dy = max(GOAL.lo[1] - y, 0.0, y - GOAL.hi[1])
@@ -362,11 +371,7 @@ def test_once_the_goal_is_confirmed_only_the_nearest_agent_walks_to_it():
         team.start_subtask("refrigerator")
         moved_while_held = 0
         for _ in range(300):
-            observations = []
-            for i, det in enumerate(detectors):
-                obs, det.ids = world.observe(i)
-                observations.append(obs)
-            actions = team.step(observations)
+            actions = team.step(observe_all(world, detectors))
             if Action.STOP in actions:
                 break
             both = all(a.projector.confirmed is not None for a in team.agents)
@@ -712,11 +717,7 @@ def test_an_agent_steps_forward_with_a_teammate_instead_of_a_correction_that_can
         joined = alone = 0  # steps taken with a teammate; steps where one agent alone stepped forward
         actions = []
         for _ in range(300):
-            observations = []
-            for i, det in enumerate(detectors):
-                obs, det.ids = world.observe(i)
-                observations.append(obs)
-            actions = team.step(observations)
+            actions = team.step(observe_all(world, detectors))
             if Action.STOP in actions:
                 break
             alone += actions.count(Action.FORWARD) == 1

@@ -45,6 +45,7 @@ from goalvlm.perception import (
     GroundTruth,
     Reasoner,
     ReasonRequest,
+    ReasonResult,
 )
 from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
 from goalvlm.tour import between_bound_m, between_geodesic_m, first_leg_latencies
@@ -288,7 +289,7 @@ class NavigationAgent:
         instances it cannot say which one the description means; the surroundings can."""
         entries = [e for _, e in ranked]
         p = self.cfg.policy
-        tied = sum(1 for support, _ in ranked if ranked and support == ranked[0][0])
+        tied = sum(1 for support, _ in ranked if support == ranked[0][0])
         if not (p.memory_reasoner_rank and p.use_reasoning and self.reasoner is not None and self._pose is not None
                 and tied > 1):  # one instance leads on the named labels: nothing to break
             return entries
@@ -300,19 +301,27 @@ class NavigationAgent:
 
     def _place_scores(self, entries: list[MemoryEntry]) -> list[float] | None:
         """The reasoner's score for each remembered instance's place, asked as it is asked about frontiers."""
-        x, y, th = self._pose
-        radius = self.cfg.policy.landmark_radius_m
-        queries = [FrontierQuery(e.entry_id, math.hypot(e.x - x, e.y - y),
-                                 float(wrap_angle(math.atan2(e.y - y, e.x - x) - th)),
-                                 self.memory.labels_near(e.x, e.y, radius)) for e in entries]
-        try:
-            result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=queries,
-                                                        visible_labels=self._visible_labels))
-        except BackendUnavailable as exc:
-            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+        x, y, _ = self._pose
+        result = self._reason_about([(e.entry_id, e.x, e.y, math.hypot(e.x - x, e.y - y)) for e in entries])
+        if result is None:
             return None
         scores = [float(result.frontier_scores.get(e.entry_id, 0.0)) for e in entries]
         return scores if all(math.isfinite(v) for v in scores) else None
+
+    def _reason_about(self, places: list[tuple[int, float, float, float]]) -> ReasonResult | None:
+        """Ask the reasoner to rank places ``(id, x, y, distance_m)`` for the goal, each described by the
+        landmarks remembered near it; ``None`` (and the reasoner marked degraded) when it is unavailable."""
+        x, y, th = self._pose
+        radius = self.cfg.policy.landmark_radius_m
+        queries = [FrontierQuery(pid, dist, float(wrap_angle(math.atan2(py - y, px - x) - th)),
+                                 [] if self.memory is None else self.memory.labels_near(px, py, radius))
+                   for pid, px, py, dist in places]
+        try:
+            return self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=queries,
+                                                      visible_labels=self._visible_labels))
+        except BackendUnavailable as exc:
+            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+            return None
 
     # ------------------------------------------------------------------ phase 1
     def perceive(self, obs: AgentObservation) -> None:
@@ -707,19 +716,12 @@ class NavigationAgent:
         return Proposal(self.agent_id, frontiers, np.asarray(utilities, dtype=np.float64), backend)
 
     def _frontier_scores(self, frontiers: list[Frontier]) -> tuple[np.ndarray | None, str]:
-        x, y, th = self._pose
-        queries = []
+        places = []
         for f in frontiers:
             fx, fy = self.frame.cell_to_world(*f.waypoint)
-            landmarks = [] if self.memory is None else self.memory.labels_near(float(fx), float(fy),
-                                                                               self.cfg.policy.landmark_radius_m)
-            bearing = float(wrap_angle(math.atan2(float(fy) - y, float(fx) - x) - th))
-            queries.append(FrontierQuery(f.frontier_id, f.distance_m, bearing, landmarks))
-        try:
-            result = self.reasoner.reason(ReasonRequest(goal=self.state.goal_text, frontiers=queries,
-                                                        visible_labels=self._visible_labels))
-        except BackendUnavailable as exc:
-            self.state.degraded["reasoner"] = str(exc) or "unavailable"
+            places.append((f.frontier_id, float(fx), float(fy), f.distance_m))
+        result = self._reason_about(places)
+        if result is None:
             return None, ""
         scores = np.array([result.frontier_scores.get(f.frontier_id, 0.0) for f in frontiers], dtype=np.float64)
         if not np.all(np.isfinite(scores)) or scores.sum() <= 0:
