@@ -291,3 +291,34 @@ def test_a_ray_grazing_the_wall_a_picture_hangs_on_is_blocked_only_under_the_old
     smap, mirror, reflected, _ = _mirror_scene(cfg, intr, pose)
     obs = projector.project(mirror, reflected, pose, intr, smap.obstacle_mask(), walls_crossed_only=True)
     assert obs.rejected_reason == REJECT_BEHIND_WALL
+
+
+def _cells_obs(cells: list[tuple[int, int]], x: float = 2.0, y: float = 1.0) -> GoalObservation:
+    rows, cols = (np.array(v, dtype=np.int64) for v in zip(*cells, strict=True))
+    return GoalObservation(cells=(rows, cols), centroid_world=(x, y), centroid_cell=(int(rows[0]), int(cols[0])),
+                           n_inliers=len(cells))
+
+
+@pytest.mark.parametrize("min_support", [1, 2])
+def test_a_cell_only_one_observation_put_the_goal_in_is_not_trusted_once_others_agree(cfg, min_support):
+    cfg.goal.cell_min_support = min_support
+    projector = GoalProjector(cfg, SemanticMap(cfg).frame)
+    body = [(260, 280), (260, 281), (261, 280)]
+    bled = (250, 270)  # one frame's mask spilled onto the neighbour in front: a cell half a metre nearer
+    assert projector.observe(0.8, _cells_obs(body + [bled])) is None
+    goal = projector.observe(0.8, _cells_obs(body[:2]))
+    cells = set(zip(*(v.tolist() for v in goal.cells), strict=True))
+    if min_support == 1:
+        assert cells == set(body) | {bled}  # the union of what any observation saw
+    else:
+        assert cells == set(body[:2])  # what both observations saw
+    # a later sighting that sees the third body cell again makes it trusted; the spill stays out
+    refined = projector.observe(0.8, _cells_obs([body[2]]))
+    cells = set(zip(*(v.tolist() for v in refined.cells), strict=True))
+    assert cells == (set(body) | {bled} if min_support == 1 else set(body))
+    # while no cell has the support asked for (one observation only), the goal keeps every cell it has
+    cfg.goal.cell_min_support = 3
+    fresh = GoalProjector(cfg, SemanticMap(cfg).frame)
+    fresh.observe(0.8, _cells_obs(body))
+    goal = fresh.observe(0.8, _cells_obs([(300, 300)]))
+    assert goal is not None and len(goal.cells[0]) == len(body) + 1

@@ -67,6 +67,12 @@ class GoalConfig(_Section):
     # masks whose core would keep fewer than max(min pixels, a quarter of the mask) are projected whole
     mask_erode_px: int = Field(2, ge=0)
     mask_core_min_pixels: int = Field(12, ge=1)
+    # a confirmed goal's cells are those at least this many of its observations put it in (the best-supported
+    # ones while none has that many; 1: every cell any observation put it in). The agent plans to and stops
+    # at the nearest goal cell, and a mask that bled onto a neighbour in a single frame left cells up to a
+    # metre in front of the object: the agent stopped 0.6 m from them and 1.1-1.6 m from the object (val 50:
+    # a potted plant, a coffee table, a trash can)
+    cell_min_support: int = Field(1, ge=1)
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
     floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point

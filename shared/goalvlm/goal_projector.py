@@ -77,6 +77,9 @@ class GoalProjector:
         self._streak: list[tuple[float, GoalObservation]] = []
         self._confirmed: ConfirmedGoal | None = None
         self._support_weight = 0.0
+        # the confirmed goal's cells (flat indices, sorted) and how many of its observations put each there
+        self._cell_flat = np.zeros(0, dtype=np.int64)
+        self._cell_count = np.zeros(0, dtype=np.int64)
 
     @property
     def confirmed(self) -> ConfirmedGoal | None:
@@ -90,6 +93,8 @@ class GoalProjector:
         self._streak = []
         self._confirmed = None
         self._support_weight = 0.0
+        self._cell_flat = np.zeros(0, dtype=np.int64)
+        self._cell_count = np.zeros(0, dtype=np.int64)
 
     def adopt(self, goal: ConfirmedGoal) -> None:
         """Take a goal a teammate confirmed as this projector's own. Its support is the teammate's, not
@@ -97,6 +102,10 @@ class GoalProjector:
         self._streak = []
         self._confirmed = goal
         self._support_weight = 0.0
+        # the teammate sent the cells it trusts: they count as seen often enough here too
+        rows, cols = (np.asarray(v, dtype=np.int64) for v in goal.cells)
+        self._cell_flat = np.unique(rows * self.frame.size_cells + cols)
+        self._cell_count = np.full(self._cell_flat.size, self.cfg.goal.cell_min_support, dtype=np.int64)
 
     # ------------------------------------------------------------------ projection
     def project(
@@ -270,7 +279,11 @@ class GoalProjector:
         return float(c[0]), float(c[1])
 
     def _confirm(self) -> None:
-        cells = self._union_cells([o.cells for _, o in self._streak])
+        self._cell_flat = np.zeros(0, dtype=np.int64)
+        self._cell_count = np.zeros(0, dtype=np.int64)
+        for _, o in self._streak:
+            self._count_cells(o.cells)
+        cells = self._trusted_cells()
         centroid = self._streak_centroid()
         self._support_weight = float(sum(max(o.n_inliers, 1) for _, o in self._streak))
         self._confirmed = ConfirmedGoal(
@@ -291,14 +304,31 @@ class GoalProjector:
         self._confirmed = ConfirmedGoal(
             centroid_world=(cx, cy),
             centroid_cell=tuple(int(v) for v in self.frame.world_to_cell(cx, cy)),
-            cells=self._union_cells([goal.cells, obs.cells]),
+            cells=self._count_cells(obs.cells),
             score=max(goal.score, score),
             n_detections=goal.n_detections + 1,
         )
 
-    def _union_cells(self, cell_sets: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    def _count_cells(self, cells: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Add one observation's cells to the goal's cell counts; returns the cells now trusted."""
         n = self.frame.size_cells
-        flat = np.unique(np.concatenate([r * n + c for r, c in cell_sets]))
+        flat = np.unique(np.asarray(cells[0], dtype=np.int64) * n + np.asarray(cells[1], dtype=np.int64))
+        merged = np.concatenate([self._cell_flat, flat])
+        counts = np.concatenate([self._cell_count, np.ones(flat.size, dtype=np.int64)])
+        self._cell_flat, inverse = np.unique(merged, return_inverse=True)
+        self._cell_count = np.bincount(inverse, weights=counts).astype(np.int64)
+        return self._trusted_cells()
+
+    def _trusted_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The cells at least ``GoalConfig.cell_min_support`` observations put the goal in (the best-supported
+        ones while none has that many). A mask that bled onto a neighbour in one frame puts cells in front of
+        the object that the next frame's mask does not, and the agent, stopping at the nearest goal cell,
+        would stop outside success range."""
+        n = self.frame.size_cells
+        if self._cell_count.size == 0:
+            return _empty_cells()
+        need = min(self.cfg.goal.cell_min_support, int(self._cell_count.max()))
+        flat = self._cell_flat[self._cell_count >= need]
         return (flat // n, flat % n)
 
     @staticmethod
