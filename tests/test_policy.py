@@ -793,3 +793,26 @@ def test_after_a_rejected_remembered_instance_the_next_one_is_walked_to_up_to_me
         assert leads == [first, second] and second.rejected
     assert agent.state.memory_rejections == max_leads
     assert agent.state.memory_hits == 1  # one subtask that started with a remembered instance
+
+
+def _square_detection(prompt: str, score: float, r0: int, c0: int, side: int, shape=(64, 64)) -> Detection:
+    mask = np.zeros(shape, bool)
+    mask[r0:r0 + side, c0:c0 + side] = True
+    return Detection(prompt=prompt, score=score, box=(c0, r0, c0 + side, r0 + side), mask=mask)
+
+
+@pytest.mark.parametrize("overlap", ["iou", "smaller"])
+def test_a_small_objects_head_noun_on_a_mask_a_pixel_wider_verifies_it_only_by_the_smaller_mask(overlap):
+    """Two prompts' masks of one small object differ by a pixel at the boundary: a 6 x 6 px core against a
+    10 x 10 px mask has IoU 0.36 but lies wholly inside it. A neighbour's mask touching it never matches."""
+    cfg = small_cfg("goalvlm")
+    cfg.goal.mask_overlap = overlap
+    agent = NavigationAgent(cfg, 0)
+    agent.start_subtask(DESCRIPTION)
+    description = _square_detection(DESCRIPTION, 0.8, 20, 20, 6)
+    head = _square_detection("refrigerator", 0.8, 18, 18, 10)
+    kept, missed = agent._verified([description], [description, head])
+    assert (kept, missed) == (([description], []) if overlap == "smaller" else ([], [description]))
+    neighbour = _square_detection("refrigerator", 0.8, 20, 26, 10)  # shares no pixel, abuts its right side
+    touching = _square_detection("refrigerator", 0.8, 20, 25, 10)  # overlaps its last column: 6 of 36 px
+    assert agent._verified([description], [description, neighbour, touching]) == ([], [description])

@@ -90,7 +90,13 @@ class GoalConfig(_Section):
     # scores at least this fraction of it -- the other rugs score visibly lower for the description
     verify_descriptions: bool = True
     description_score_ratio: float = Field(0.97, gt=0, le=1)
-    description_mask_iou: float = Field(0.5, gt=0, le=1)
+    description_mask_iou: float = Field(0.5, gt=0, le=1)  # the least mask overlap (mask_overlap) of one object
+    # how two prompts' masks are judged to cover one object (the head noun check, a competitor's mask, one
+    # memory label per object): "iou", or "smaller" (the intersection over the smaller mask). Masks of one
+    # object from two prompts differ at the boundary by a pixel or two; for a small object (a book of 60-100
+    # px) one eroded and one dilated mask have an IoU of 0.3-0.4, so its head noun "was not detected" on it
+    # (val-0034: the red book refused up close while the agent walked on)
+    mask_overlap: Literal["iou", "smaller"] = "iou"
     # open-vocabulary classification: a goal detection is dropped when another landmark prompt (neither a
     # broader nor a narrower name of the goal) scores the same mask so much higher that score x ratio still
     # beats the goal's -- the kitchen sink seen when asked for a bathroom sink

@@ -372,7 +372,7 @@ class NavigationAgent:
             self._choose_inspection(head_missed, obs, obstacle)
         unverified = {id(d) for d in detections if d.prompt == self.state.goal_text} - {id(d) for d in goal_dets}
         named = _best_label_per_mask([d for d in detections if id(d) not in unverified],
-                                     self.cfg.goal.description_mask_iou)
+                                     self.cfg.goal.description_mask_iou, self.cfg.goal.mask_overlap)
         self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         if complete:  # else the last labels stand: the view has moved by one step
             self._visible_labels = sorted({d.prompt for d in detections
@@ -437,7 +437,7 @@ class NavigationAgent:
             reference = det.score
             reason = None
             if head is not None:
-                match, overlap = _best_overlap(det, heads)
+                match, overlap = _best_overlap(det, heads, g.mask_overlap)
                 if match is None or overlap < g.description_mask_iou:
                     reason = "head noun not detected"
                 elif det.score < g.description_score_ratio * match.score:
@@ -445,7 +445,7 @@ class NavigationAgent:
                 else:
                     reference = match.score
             if reason is None:
-                rival = max((r for r in rivals if _iou(det, r) >= g.description_mask_iou),
+                rival = max((r for r in rivals if _iou(det, r, g.mask_overlap) >= g.description_mask_iou),
                             key=lambda r: r.score, default=None)
                 if rival is not None and rival.score * g.competitor_ratio > reference:
                     reason = f"looks more like {rival.prompt}"
@@ -1240,32 +1240,33 @@ def _competes(prompt: str, noun: str) -> bool:
     return not (a <= b or b <= a)
 
 
-def _best_overlap(det: Detection, others: list[Detection]) -> tuple[Detection | None, float]:
-    """The detection overlapping ``det`` most (the higher score on ties) and that IoU."""
-    scored = [(_iou(det, o), o.score, i) for i, o in enumerate(others)]
+def _best_overlap(det: Detection, others: list[Detection], how: str = "iou") -> tuple[Detection | None, float]:
+    """The detection overlapping ``det`` most (the higher score on ties) and that overlap (``_iou``)."""
+    scored = [(_iou(det, o, how), o.score, i) for i, o in enumerate(others)]
     if not scored:
         return None, 0.0
     iou, _, i = max(scored, key=lambda t: (t[0], t[1], -t[2]))
     return others[i], iou
 
 
-def _best_label_per_mask(detections: list[Detection], iou: float) -> list[Detection]:
+def _best_label_per_mask(detections: list[Detection], iou: float, how: str = "iou") -> list[Detection]:
     """One detection per object: where masks of several prompts overlap, the best-scoring prompt names it."""
     order = sorted(detections, key=lambda d: -d.score)
     kept: list[Detection] = []
     for det in order:
-        if all(_iou(det, k) < iou for k in kept):
+        if all(_iou(det, k, how) < iou for k in kept):
             kept.append(det)
     return kept
 
 
-def _iou(a: Detection, b: Detection) -> float:
-    """Mask IoU of two detections; 0 at once when their boxes (the masks' bounds) do not meet -- most pairs
-    of a frame's detections, so a step with dozens of them stays cheap."""
+def _iou(a: Detection, b: Detection, how: str = "iou") -> float:
+    """Mask overlap of two detections (``GoalConfig.mask_overlap``: IoU, or the intersection over the smaller
+    mask); 0 at once when their boxes (the masks' bounds) do not meet -- most pairs of a frame's detections,
+    so a step with dozens of them stays cheap."""
     (ax0, ay0, ax1, ay1), (bx0, by0, bx1, by1) = a.box, b.box
     if ax1 <= bx0 or bx1 <= ax0 or ay1 <= by0 or by1 <= ay0:
         return 0.0
-    return _mask_iou(a.mask, b.mask)
+    return _mask_iou(a.mask, b.mask) if how == "iou" else _mask_overlap_of_smaller(a.mask, b.mask)
 
 
 def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -1273,6 +1274,13 @@ def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
         return 0.0
     union = np.count_nonzero(a | b)
     return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def _mask_overlap_of_smaller(a: np.ndarray, b: np.ndarray) -> float:
+    if a.shape != b.shape:
+        return 0.0
+    smaller = min(np.count_nonzero(a), np.count_nonzero(b))
+    return np.count_nonzero(a & b) / smaller if smaller else 0.0
 
 
 def allocate_team(
