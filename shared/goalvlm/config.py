@@ -95,7 +95,9 @@ class GoalConfig(_Section):
     # memory label per object): "iou", or "smaller" (the intersection over the smaller mask). Masks of one
     # object from two prompts differ at the boundary by a pixel or two; for a small object (a book of 60-100
     # px) one eroded and one dilated mask have an IoU of 0.3-0.4, so its head noun "was not detected" on it
-    # (val-0034: the red book refused up close while the agent walked on)
+    # (val-0034: the red book refused up close while the agent walked on). "smaller" against "iou", train 0-15
+    # chains (goalvlm SR 0.794, SPL 0.398): SR 0.753, SPL 0.362 (first differing subtasks +1 / -1, SPL sum
+    # +0.41): a looser match lets more wrong masks through too; not the default
     mask_overlap: Literal["iou", "smaller"] = "iou"
     # open-vocabulary classification: a goal detection is dropped when another landmark prompt (neither a
     # broader nor a narrower name of the goal) scores the same mask so much higher that score x ratio still
