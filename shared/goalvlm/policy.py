@@ -496,6 +496,9 @@ class NavigationAgent:
         self._abandoned_goals.append(place)  # not adopted again from a teammate
         self._refused_goals.append(place)
         self.vetoed_goals.append(place)
+        if self.memory is not None:
+            # the lucky frames stored the goal's label there too: a later subtask must not be sent to it
+            self.memory.reject_near(self.state.goal_text, *place, self.cfg.goal.same_place_radius_m)
         self._approach_best, self._approach_stall = math.inf, 0
         key = f"confirmed goal dropped: {why}"
         self.state.goal_rejections[key] = self.state.goal_rejections.get(key, 0) + 1
