@@ -71,8 +71,11 @@ class GoalConfig(_Section):
     # ones while none has that many; 1: every cell any observation put it in). The agent plans to and stops
     # at the nearest goal cell, and a mask that bled onto a neighbour in a single frame left cells up to a
     # metre in front of the object: the agent stopped 0.6 m from them and 1.1-1.6 m from the object (val 50:
-    # a potted plant, a coffee table, a trash can)
-    cell_min_support: int = Field(1, ge=1)
+    # a potted plant, a coffee table, a trash can; 2 or 3 turned three of four such stops into successes).
+    # 2 against 1, train 0-15 chains: goalvlm SR 0.794 -> 0.804, SPL 0.398 -> 0.396 (paired first differing
+    # subtasks +2 / -0 successes, SPL sum +1.05); nearest frontier 0.835 -> 0.845, 0.422 -> 0.407 (+0 / -0,
+    # -0.18). 3: goalvlm 0.784 / 0.372 (+1 / -0, +0.43)
+    cell_min_support: int = Field(2, ge=1)
     wall_check: bool = True  # reject goal points seen through a mapped wall (mirrors, glass)
     floor_height_m: float = 0.05  # goal-mask points below this are floor bleeding, not the object
     wall_check_margin_m: float = 0.3  # a blocking wall must lie at least this far in front of the point
