@@ -874,3 +874,47 @@ def test_a_confirmed_goal_later_frames_see_as_a_competitor_is_dropped_for_the_te
     for _ in range(2):
         team.step(observe_all(world, detectors))
     assert agents[0].projector.confirmed is not None
+
+
+class FavoursFrontier:
+    """A reasoner that rates one frontier id far above the others."""
+
+    name = "favours-one"
+
+    def __init__(self, favourite: int):
+        self.favourite = favourite
+
+    def reason(self, request):
+        from goalvlm.perception import ReasonResult
+
+        raw = {f.frontier_id: (0.9 if f.frontier_id == self.favourite else 0.1) for f in request.frontiers}
+        total = sum(raw.values())
+        return ReasonResult(caption="", room_type="unknown", room_probabilities={}, gate=0.5,
+                            frontier_scores={k: v / total for k, v in raw.items()}, backend=self.name)
+
+
+def test_near_the_start_of_a_subtask_the_distance_term_weighs_start_distance_weight():
+    from goalvlm.frontiers import Frontier
+
+    cfg = small_cfg("goalvlm")
+    cfg.policy.start_distance_weight = 0.95
+    cfg.policy.start_distance_path_m = 3.0
+    agent = NavigationAgent(cfg, 0, reasoner=FavoursFrontier(favourite=2))
+    agent.start_subtask("refrigerator")
+    agent._pose = (0.0, 0.0, 0.0)
+
+    def frontier(fid: int, col: int, distance: float) -> Frontier:
+        return Frontier(fid, np.array([[100, col]]), 20, (100.0, float(col)), (100, col), distance, 1.0)
+
+    near, far = frontier(1, 140, 2.0), frontier(2, 160, 3.0)
+
+    def pick() -> int:
+        proposal = agent._goalvlm_utilities([near, far])
+        return proposal.frontiers[int(np.argmax(proposal.utilities))].frontier_id
+
+    assert pick() == near.frontier_id  # at the start: the near frontier, though the reasoner rates it low
+    agent.subtask_path_m = 3.5
+    assert pick() == far.frontier_id  # once the agent has walked a few metres: distance_weight again
+    cfg.policy.start_distance_weight = None
+    agent.subtask_path_m = 0.0
+    assert pick() == far.frontier_id  # off: distance_weight throughout

@@ -264,6 +264,14 @@ class PolicyConfig(_Section):
     # but whole chains got worse, train 0-15 / 16-31: SR 0.784 -> 0.742 / 0.773 -> 0.742, SPL 0.328 -> 0.307 /
     # 0.330 -> 0.290 (first differing subtasks +1/-2, -0.52 / +4/-2, +0.76): not adopted
     distance_weight: float = 0.6
+    # near the start of a subtask the distance term weighs this much instead (None: distance_weight
+    # throughout), until the agent has walked start_distance_path_m in the subtask. GOAT chains put a third
+    # of the targets within 2 m (geodesic) of where the previous one was found; when the start scan does not
+    # see one (behind furniture, round a corner), the near frontiers hold it, and an early walk to a far,
+    # semantically better frontier costs a large share of a short path (val 50: GoalVLM SPL 0.306 against
+    # nearest frontier's 0.359 on those subtasks, 0.346 against 0.298 on goals 5 m and farther)
+    start_distance_weight: float | None = Field(None, ge=0.0, le=1.0)
+    start_distance_path_m: float = Field(3.0, ge=0.0)
     # the distance term's unit: None divides by the farthest candidate's distance, a number (m) by itself
     # (a detour then costs the same whatever else is on offer). 5 m against None -- train 0-15 / 16-31: SPL
     # 0.328 -> 0.367 / 0.330 -> 0.328, SR 0.784 -> 0.784 / 0.773 -> 0.753, paired first differing subtasks

@@ -752,7 +752,7 @@ class NavigationAgent:
             # s_vlm is a distribution over the K candidates; scale to [0, 1] like the min-max-normalised UCB
             s = s_vlm / max(float(s_vlm.max()), 1e-9)
             utilities = (1.0 - w) * s + w * v_ucb
-        dw = self.cfg.policy.distance_weight if price_distance else 0.0
+        dw = self._distance_weight() if price_distance else 0.0
         if dw > 0:
             d = np.array([f.distance_m for f in frontiers])
             scale = self.cfg.policy.distance_scale_m
@@ -760,6 +760,14 @@ class NavigationAgent:
             # it is the same every time (and near candidates differ little, so the semantics choose among them)
             utilities = (1.0 - dw) * utilities + dw * (1.0 - d / (scale if scale else d.max() + 1e-6))
         return Proposal(self.agent_id, frontiers, np.asarray(utilities, dtype=np.float64), backend)
+
+    def _distance_weight(self) -> float:
+        """The distance term's weight in the utility: ``start_distance_weight`` until the agent has walked
+        ``start_distance_path_m`` in the subtask, ``distance_weight`` after."""
+        p = self.cfg.policy
+        if p.start_distance_weight is not None and self.subtask_path_m < p.start_distance_path_m:
+            return p.start_distance_weight
+        return p.distance_weight
 
     def _frontier_scores(self, frontiers: list[Frontier]) -> tuple[np.ndarray | None, str]:
         places = []
