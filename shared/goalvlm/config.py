@@ -182,7 +182,8 @@ class PlanningConfig(_Section):
     forward_tolerance_deg: float = Field(15.0, ge=0.0)
     short_term_goal_cells: int = 25  # clip, 1.25 m
     # STOP when this close to a confirmed goal (inside the 1.0 m success radius); train 0-15 with 0.85 / 0.9:
-    # SR 0.794 -> 0.732, SPL 0.356 -> 0.322
+    # SR 0.794 -> 0.732, SPL 0.356 -> 0.322. With goal.cell_min_support = 2 (fewer stray goal cells), 0.8 against
+    # 0.7: SR 0.804 -> 0.773, SPL 0.396 -> 0.404 (first differing subtasks +2 / -1, SPL sum +0.75): noise-sized
     stop_radius_m: float = 0.7
     stuck_stop_radius_m: float = 0.8  # blocked this close to the goal: STOP rather than push
     # until the agent has walked early_stop_path_m in the subtask it STOPs within early_stop_radius_m: a target
@@ -269,7 +270,9 @@ class PolicyConfig(_Section):
     # of the targets within 2 m (geodesic) of where the previous one was found; when the start scan does not
     # see one (behind furniture, round a corner), the near frontiers hold it, and an early walk to a far,
     # semantically better frontier costs a large share of a short path (val 50: GoalVLM SPL 0.306 against
-    # nearest frontier's 0.359 on those subtasks, 0.346 against 0.298 on goals 5 m and farther)
+    # nearest frontier's 0.359 on those subtasks, 0.346 against 0.298 on goals 5 m and farther). 0.9 for the
+    # first 3 m against off, train 0-15 chains (goalvlm SR 0.804, SPL 0.396): SR 0.753, SPL 0.409 (first
+    # differing subtasks +0 / -2, SPL sum -0.86): not the default
     start_distance_weight: float | None = Field(None, ge=0.0, le=1.0)
     start_distance_path_m: float = Field(3.0, ge=0.0)
     # the distance term's unit: None divides by the farthest candidate's distance, a number (m) by itself
