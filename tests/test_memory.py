@@ -147,14 +147,3 @@ def test_of_several_remembered_instances_a_description_picks_the_one_beside_what
     assert [e.entry_id for e in mem.query_head_noun(goal)] == [brightest.entry_id]
     with pytest.raises(ValueError):
         ObjectMemory(encoder, relation_radius_m=0.0)
-
-
-def test_reject_near_marks_only_that_label_in_that_place(encoder):
-    memory = ObjectMemory(encoder, match_threshold=0.8)
-    wrong = memory.add("sofa", 1.0, 1.0, 0.6)
-    far = memory.add("sofa", 5.0, 1.0, 0.9)
-    other = memory.add("ottoman", 1.1, 1.0, 0.9)
-    assert memory.reject_near("Sofa", 1.2, 1.0, 0.75) == 1
-    assert wrong.rejected and not far.rejected and not other.rejected
-    assert memory.reject_near("sofa", 1.2, 1.0, 0.75) == 0  # already rejected
-    assert memory.query("sofa") == [far]

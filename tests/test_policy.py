@@ -811,69 +811,11 @@ def test_a_small_objects_head_noun_on_a_mask_a_pixel_wider_verifies_it_only_by_t
     agent.start_subtask(DESCRIPTION)
     description = _square_detection(DESCRIPTION, 0.8, 20, 20, 6)
     head = _square_detection("refrigerator", 0.8, 18, 18, 10)
-    kept, missed, outclassed = agent._verified([description], [description, head])
+    kept, missed = agent._verified([description], [description, head])
     assert (kept, missed) == (([description], []) if overlap == "smaller" else ([], [description]))
-    assert outclassed == []
     neighbour = _square_detection("refrigerator", 0.8, 20, 26, 10)  # shares no pixel, abuts its right side
     touching = _square_detection("refrigerator", 0.8, 20, 25, 10)  # overlaps its last column: 6 of 36 px
-    assert agent._verified([description], [description, neighbour, touching]) == ([], [description], [])
-
-
-class LuckyThenOutclassedDetector(GoalBoxDetector):
-    """The goal prompt fires on the box in every frame; from frame ``lucky + 1`` on, a landmark prompt
-    ("dishwasher") scores the same mask far higher -- what the box really is."""
-
-    def __init__(self, goal_id: int, lucky: int = 2):
-        super().__init__(goal_id)
-        self.lucky = lucky
-
-    def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
-        self.calls += 1
-        mask = self.ids == self.goal_id
-        if mask.sum() < 15:
-            return []
-        rows, cols = np.nonzero(mask)
-        box = (int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1)
-        out = [Detection(prompt="refrigerator", score=0.6, box=box, mask=mask)] if "refrigerator" in prompts else []
-        if self.calls > self.lucky and "dishwasher" in prompts:
-            out.append(Detection(prompt="dishwasher", score=0.95, box=box, mask=mask))
-        return out
-
-
-@pytest.mark.parametrize("veto", [0, 2])
-def test_a_confirmed_goal_later_frames_see_as_a_competitor_is_dropped_for_the_team_and_not_confirmed_again(veto):
-    cfg = small_cfg()
-    cfg.goal.outclassed_veto = veto
-    cfg.policy.start_scan_turns = 0
-    world = BoxWorld(cfg, [(2.0, 1.6, math.pi), (2.2, 1.0, math.pi)])  # both facing the box
-    detectors = [LuckyThenOutclassedDetector(len(world_boxes())), GoalBoxDetector(-1)]  # the second sees nothing
-    agents = [NavigationAgent(cfg, i, detector=d) for i, d in enumerate(detectors)]
-    team = Team(agents)
-    team.start_subtask("refrigerator")
-    for _ in range(2):  # two lucky frames in a row: confirmed, and shared with the teammate
-        team.step(observe_all(world, detectors))
-    assert agents[0].projector.confirmed is not None
-    assert agents[1].projector.confirmed is not None
-    for _ in range(2):  # nearer looks: a dishwasher; the agents turn, not walk, so the box stays in view
-        team.step(observe_all(world, detectors))
-    rejections = agents[0].state.goal_rejections
-    assert rejections.get("looks more like dishwasher", 0) == 2
-    if veto == 0:
-        assert agents[0].projector.confirmed is not None and agents[1].projector.confirmed is not None
-        return
-    assert agents[0].projector.confirmed is None
-    assert rejections["confirmed goal dropped: outclassed"] == 1
-    assert agents[1].projector.confirmed is None  # the teammate that adopted it let it go as well
-    # two more lucky frames in the same place confirm nothing: the place is refused for this subtask
-    detectors[0].calls, detectors[0].lucky = 0, 10
-    for _ in range(3):
-        team.step(observe_all(world, detectors))
-    assert agents[0].projector.confirmed is None and agents[1].projector.confirmed is None
-    # a new subtask forgets the refusal
-    team.start_subtask("refrigerator")
-    for _ in range(2):
-        team.step(observe_all(world, detectors))
-    assert agents[0].projector.confirmed is not None
+    assert agent._verified([description], [description, neighbour, touching]) == ([], [description])
 
 
 class FavoursFrontier:

@@ -88,15 +88,6 @@ class GoalConfig(_Section):
     # successes +1 / -0, SPL +0.02; train 16-31, with a79f1de's change, against f806e46: 12, +2 / -0, +0.93)
     wall_check_crossed_only: bool = True
     success_radius_m: float = 1.0
-    # a confirmed goal is dropped (and not confirmed again in that place in the subtask) once at least this many
-    # later frames saw a goal detection there that a competing landmark outclassed (reject_competitors), and
-    # more of them than saw the goal accepted there (0: never). Two lucky frames in a row confirm a wrong
-    # object (val: an ottoman for a sofa, a suitcase for a laundry basket, a dresser for a wardrobe), and the
-    # frames after it, nearer, see it for what it is. 2 against 0, train 0-15 chains: it fired in 2 subtasks of
-    # goalvlm's (successes +0 / -1, SPL sum -1.46) and in none of nearest frontier's -- the wrong objects on val
-    # were seen as the goal in most later frames too (a dresser for a wardrobe: 10 frames for, 3 against);
-    # not the default
-    outclassed_veto: int = Field(0, ge=0)
     # a description goal ("the small grey rug next to the bed") is also prompted by its head noun ("rug"): a
     # goal detection counts only where the head noun is detected on the same mask and the description
     # scores at least this fraction of it -- the other rugs score visibly lower for the description

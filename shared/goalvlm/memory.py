@@ -204,16 +204,6 @@ class ObjectMemory:
             raise KeyError(f"no memory entry {entry_id}")
         self._entries[entry_id].rejected = True
 
-    def reject_near(self, label: str, x: float, y: float, radius_m: float) -> int:
-        """Mark every entry of ``label`` within ``radius_m`` of ``(x, y)`` rejected (what was stored there under
-        that label turned out to be something else); returns how many were newly rejected."""
-        label = _normalise_label(label)
-        hit = [e for e in self._entries.values()
-               if e.label == label and not e.rejected and math.hypot(e.x - x, e.y - y) <= radius_m]
-        for e in hit:
-            e.rejected = True
-        return len(hit)
-
     def labels_near(self, x: float, y: float, radius_m: float) -> list[str]:
         """Distinct labels of non-rejected entries within ``radius_m`` (e.g. landmarks near a frontier)."""
         found = {e.label for e in self._entries.values()

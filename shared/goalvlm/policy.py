@@ -216,8 +216,6 @@ class NavigationAgent:
         # (the teammate that holds it walks there instead of waiting on an agent that is stuck)
         self._abandoned_goals: list[tuple[float, float]] = []
         self._refused_goals: list[tuple[float, float]] = []  # abandoned near the goal: see refuse_abandoned_within_m
-        self.vetoed_goals: list[tuple[float, float]] = []  # confirmed goals dropped on later evidence (this subtask)
-        self._goal_votes = [0, 0]  # frames since confirmation that saw the confirmed goal as it / as a competitor
 
     # ------------------------------------------------------------------ task
     def start_subtask(self, goal_text: str) -> None:
@@ -249,8 +247,6 @@ class NavigationAgent:
         self._blacklist = []
         self._abandoned_goals = []
         self._refused_goals = []
-        self.vetoed_goals = []
-        self._goal_votes = [0, 0]
         self._second_pass = False
         self._scan_left = self.cfg.policy.start_scan_turns
         # a new target is looked for up close again (what was seen from afar may hold it)
@@ -343,8 +339,8 @@ class NavigationAgent:
         rays = self.value_map.view_rays(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
         self._mark_seen_free_space(obs, rays)
         detections, complete = self._detect(obs)
-        goal_dets, head_missed, outclassed = self._verified(
-            [d for d in detections if d.prompt == self.state.goal_text], detections)
+        goal_dets, head_missed = self._verified([d for d in detections if d.prompt == self.state.goal_text],
+                                                detections)
         best = max(goal_dets, key=lambda d: d.score, default=None)
         obstacle = self.map.grid[TALL] > 0.5
         goal_obs = None
@@ -360,14 +356,6 @@ class NavigationAgent:
             if goal_obs is None or not goal_obs.accepted:
                 reason = "empty" if goal_obs is None else goal_obs.rejected_reason
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        held = self.projector.confirmed
-        if held is None:
-            self._goal_votes = [0, 0]
-        elif goal_obs is not None and goal_obs.accepted and self._in_place_of(goal_obs.centroid_world,
-                                                                              [held.centroid_world]):
-            self._goal_votes[0] += 1
-        elif outclassed and self.cfg.goal.outclassed_veto > 0:
-            self._vote_against(held, outclassed, obs, obstacle)
         if best is None and head_missed:
             # the description was seen but its head noun missed in this frame: neither a confirmation nor
             # evidence against one, so the streak of consistent detections is kept
@@ -431,21 +419,20 @@ class NavigationAgent:
         near = np.hypot(cx - x, cy - y) <= self.cfg.policy.close_range_m
         self.close_seen[rows[near] + r0, cols[near] + c0] = True
 
-    def _verified(self, goal_dets: list[Detection], detections: list[Detection]
-                  ) -> tuple[list[Detection], list[Detection], list[Detection]]:
+    def _verified(self, goal_dets: list[Detection],
+                  detections: list[Detection]) -> tuple[list[Detection], list[Detection]]:
         """The goal detections of a description goal that name this very instance: its head noun is
         detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
         (size, distance) scales both scores alike, so their ratio measures how well the attributes fit.
-        Also returns the goal detections refused only because the head noun was not detected on them, and
-        those refused because a competing landmark explains their mask better."""
+        Also returns the goal detections refused only because the head noun was not detected on them."""
         if not goal_dets:
-            return goal_dets, [], []
+            return goal_dets, []
         g = self.cfg.goal
         head = self._goal_head
         heads = [d for d in detections if head is not None and d.prompt == head]
         noun = head or self.state.goal_text
         rivals = [d for d in detections if g.reject_competitors and _competes(d.prompt, noun)]
-        kept, head_missed, outclassed = [], [], []
+        kept, head_missed = [], []
         for det in goal_dets:
             reference = det.score
             reason = None
@@ -458,7 +445,7 @@ class NavigationAgent:
                 else:
                     reference = match.score
             if reason is None:
-                rival = max((r for r in rivals if _iou(det, r, g.mask_overlap) >= g.description_mask_iou),
+                rival = max((r for r in rivals if _overlap(det, r, g.mask_overlap) >= g.description_mask_iou),
                             key=lambda r: r.score, default=None)
                 if rival is not None and rival.score * g.competitor_ratio > reference:
                     reason = f"looks more like {rival.prompt}"
@@ -467,41 +454,8 @@ class NavigationAgent:
             else:
                 if reason == "head noun not detected":
                     head_missed.append(det)
-                elif reason.startswith("looks more like"):
-                    outclassed.append(det)
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        return kept, head_missed, outclassed
-
-    def _vote_against(self, held: ConfirmedGoal, outclassed: list[Detection], obs: AgentObservation,
-                      obstacle: np.ndarray) -> None:
-        """A goal detection a competitor outclassed, landing where the confirmed goal is, is a vote against it
-        (``GoalConfig.outclassed_veto``): two lucky frames in a row confirm a wrong object (an ottoman for a
-        sofa, a suitcase for a laundry basket) and the frames after it, nearer, see it for what it is."""
-        det = max(outclassed, key=lambda d: d.score)
-        seen = self.projector.project(det.mask, obs.depth, obs.pose, obs.intrinsics,
-                                      self._goal_sight_blockers(obstacle), camera_height_m=obs.camera_height_m,
-                                      walls_crossed_only=self.cfg.goal.wall_check_crossed_only)
-        if seen is None or not seen.accepted or not self._in_place_of(seen.centroid_world, [held.centroid_world]):
-            return
-        self._goal_votes[1] += 1
-        votes_for, votes_against = self._goal_votes
-        if votes_against >= self.cfg.goal.outclassed_veto and votes_against > votes_for:
-            self.drop_confirmed_goal("outclassed")
-
-    def drop_confirmed_goal(self, why: str) -> None:
-        """Forget the confirmed goal and refuse sightings in its place for the rest of the subtask."""
-        place = self.projector.confirmed.centroid_world
-        self.projector.reset()
-        self._goal_votes = [0, 0]
-        self._abandoned_goals.append(place)  # not adopted again from a teammate
-        self._refused_goals.append(place)
-        self.vetoed_goals.append(place)
-        if self.memory is not None:
-            # the lucky frames stored the goal's label there too: a later subtask must not be sent to it
-            self.memory.reject_near(self.state.goal_text, *place, self.cfg.goal.same_place_radius_m)
-        self._approach_best, self._approach_stall = math.inf, 0
-        key = f"confirmed goal dropped: {why}"
-        self.state.goal_rejections[key] = self.state.goal_rejections.get(key, 0) + 1
+        return kept, head_missed
 
     def _choose_inspection(self, hints: list[Detection], obs: AgentObservation, obstacle: np.ndarray) -> None:
         """Walk up to the best description hint not looked at closely yet (``PolicyConfig.inspect_*``)."""
@@ -1151,12 +1105,6 @@ class Team:
             raise ValueError(f"{len(observations)} observations for {len(self.agents)} agents")
         for agent, obs in zip(self.agents, observations, strict=True):
             agent.perceive(obs)
-        vetoed = [xy for a in self.agents for xy in a.vetoed_goals]
-        for a in self.agents:
-            # a teammate saw the goal for what it is: whoever holds it (adopted) drops it too
-            if vetoed and a.projector.confirmed is not None and a._in_place_of(a.projector.confirmed.centroid_world,
-                                                                               vetoed):
-                a.drop_confirmed_goal("a teammate saw a competitor there")
         self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
         close = np.logical_or.reduce([a.close_seen for a in self.agents])
         trail = np.logical_or.reduce([a.trail for a in self.agents])
@@ -1301,8 +1249,8 @@ def _competes(prompt: str, noun: str) -> bool:
 
 
 def _best_overlap(det: Detection, others: list[Detection], how: str = "iou") -> tuple[Detection | None, float]:
-    """The detection overlapping ``det`` most (the higher score on ties) and that overlap (``_iou``)."""
-    scored = [(_iou(det, o, how), o.score, i) for i, o in enumerate(others)]
+    """The detection overlapping ``det`` most (the higher score on ties) and that overlap (``_overlap``)."""
+    scored = [(_overlap(det, o, how), o.score, i) for i, o in enumerate(others)]
     if not scored:
         return None, 0.0
     iou, _, i = max(scored, key=lambda t: (t[0], t[1], -t[2]))
@@ -1314,12 +1262,12 @@ def _best_label_per_mask(detections: list[Detection], iou: float, how: str = "io
     order = sorted(detections, key=lambda d: -d.score)
     kept: list[Detection] = []
     for det in order:
-        if all(_iou(det, k, how) < iou for k in kept):
+        if all(_overlap(det, k, how) < iou for k in kept):
             kept.append(det)
     return kept
 
 
-def _iou(a: Detection, b: Detection, how: str = "iou") -> float:
+def _overlap(a: Detection, b: Detection, how: str = "iou") -> float:
     """Mask overlap of two detections (``GoalConfig.mask_overlap``: IoU, or the intersection over the smaller
     mask); 0 at once when their boxes (the masks' bounds) do not meet -- most pairs of a frame's detections,
     so a step with dozens of them stays cheap."""
