@@ -78,8 +78,7 @@ class GoalProjector:
         self._confirmed: ConfirmedGoal | None = None
         self._support_weight = 0.0
         # the confirmed goal's cells (flat indices, sorted) and how many of its observations put each there
-        self._cell_flat = np.zeros(0, dtype=np.int64)
-        self._cell_count = np.zeros(0, dtype=np.int64)
+        self._clear_cell_counts()
 
     @property
     def confirmed(self) -> ConfirmedGoal | None:
@@ -93,8 +92,7 @@ class GoalProjector:
         self._streak = []
         self._confirmed = None
         self._support_weight = 0.0
-        self._cell_flat = np.zeros(0, dtype=np.int64)
-        self._cell_count = np.zeros(0, dtype=np.int64)
+        self._clear_cell_counts()
 
     def adopt(self, goal: ConfirmedGoal) -> None:
         """Take a goal a teammate confirmed as this projector's own. Its support is the teammate's, not
@@ -279,8 +277,7 @@ class GoalProjector:
         return float(c[0]), float(c[1])
 
     def _confirm(self) -> None:
-        self._cell_flat = np.zeros(0, dtype=np.int64)
-        self._cell_count = np.zeros(0, dtype=np.int64)
+        self._clear_cell_counts()
         for _, o in self._streak:
             self._count_cells(o.cells)
         cells = self._trusted_cells()
@@ -308,6 +305,10 @@ class GoalProjector:
             score=max(goal.score, score),
             n_detections=goal.n_detections + 1,
         )
+
+    def _clear_cell_counts(self) -> None:
+        self._cell_flat = np.zeros(0, dtype=np.int64)
+        self._cell_count = np.zeros(0, dtype=np.int64)
 
     def _count_cells(self, cells: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Add one observation's cells to the goal's cell counts; returns the cells now trusted."""

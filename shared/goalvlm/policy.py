@@ -1253,16 +1253,16 @@ def _best_overlap(det: Detection, others: list[Detection], how: str = "iou") -> 
     scored = [(_overlap(det, o, how), o.score, i) for i, o in enumerate(others)]
     if not scored:
         return None, 0.0
-    iou, _, i = max(scored, key=lambda t: (t[0], t[1], -t[2]))
-    return others[i], iou
+    overlap, _, i = max(scored, key=lambda t: (t[0], t[1], -t[2]))
+    return others[i], overlap
 
 
-def _best_label_per_mask(detections: list[Detection], iou: float, how: str = "iou") -> list[Detection]:
+def _best_label_per_mask(detections: list[Detection], min_overlap: float, how: str = "iou") -> list[Detection]:
     """One detection per object: where masks of several prompts overlap, the best-scoring prompt names it."""
     order = sorted(detections, key=lambda d: -d.score)
     kept: list[Detection] = []
     for det in order:
-        if all(_overlap(det, k, how) < iou for k in kept):
+        if all(_overlap(det, k, how) < min_overlap for k in kept):
             kept.append(det)
     return kept
 
