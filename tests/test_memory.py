@@ -147,3 +147,40 @@ def test_of_several_remembered_instances_a_description_picks_the_one_beside_what
     assert [e.entry_id for e in mem.query_head_noun(goal)] == [brightest.entry_id]
     with pytest.raises(ValueError):
         ObjectMemory(encoder, relation_radius_m=0.0)
+
+
+def test_of_several_remembered_books_a_description_walks_first_to_the_one_of_its_colour(encoder):
+    mem = ObjectMemory(encoder, relation_radius_m=2.0)
+    red = mem.add("book", 0.0, 0.0, 0.9, colour=(170, 30, 30))
+    yellow = mem.add("book", 5.0, 0.0, 0.5, colour=(200, 175, 45))
+    unseen = mem.add("book", 9.0, 0.0, 0.95)  # remembered without an image: no colour
+    for x in (0.5, 5.5, 9.5):
+        mem.add("bookshelf", x, 0.5, 0.9)
+    goal = "the yellow book on the bookshelf in the bedroom"
+    assert [e.entry_id for e in mem.query_head_noun(goal)] == [unseen.entry_id, red.entry_id, yellow.entry_id]
+    ranked = mem.head_noun_ranked(goal, colour_rank=True)
+    assert [e.entry_id for _, e in ranked] == [yellow.entry_id, red.entry_id, unseen.entry_id]
+    # the named labels still come first: a red book by the bookshelf beats a yellow one without
+    alone = mem.add("book", 20.0, 0.0, 0.6, colour=(210, 185, 40))
+    assert mem.head_noun_ranked(goal, colour_rank=True)[-1][1].entry_id == alone.entry_id
+    # a description without a colour the tables know ranks by score as before
+    plain = "the natural wood book on the bookshelf in the bedroom"
+    assert mem.head_noun_ranked(plain, colour_rank=True) == mem.head_noun_ranked(plain)
+
+
+def test_an_entrys_colour_is_the_mean_of_its_sightings_and_survives_merge_and_round_trip(encoder):
+    mem = ObjectMemory(encoder)
+    entry = mem.add("mug", 1.0, 1.0, 0.6, colour=(200, 40, 40))
+    assert mem.add("mug", 1.2, 1.0, 0.7) is entry and entry.colour == (200.0, 40.0, 40.0)  # no image: kept
+    mem.add("mug", 1.1, 1.0, 0.7, colour=(100, 40, 40), count=3)
+    assert entry.colour_count == 4 and entry.colour == pytest.approx((125.0, 40.0, 40.0))
+    team = ObjectMemory(encoder)
+    team.add("mug", 1.0, 1.1, 0.5, colour=(125, 40, 40), count=4)
+    team.merge(mem)
+    (merged,) = team.entries
+    assert merged.colour_count == 8 and merged.colour == pytest.approx((125.0, 40.0, 40.0))
+    back = ObjectMemory.from_dict(json.loads(json.dumps(team.to_dict())), encoder)
+    assert back.entries[0].colour == pytest.approx(merged.colour) and back.entries[0].colour_count == 8
+    for bad in ((300, 0, 0), (1, 2), (float("nan"), 0, 0)):
+        with pytest.raises(ValueError):
+            mem.add("mug", 0.0, 0.0, 0.5, colour=bad)

@@ -58,6 +58,22 @@ def head_noun(goal_text: str) -> str:
     return " ".join(words)
 
 
+def named_colour_phrase(goal_text: str) -> str | None:
+    """The colour a goal gives its object: the colour words (with a tone, "light blue") among the modifiers
+    in front of the head noun; None when there are none. "the red cushion on the grey sofa" -> "red"."""
+    text = " ".join(_words(goal_text))
+    words = [w for w in _RELATION_RE.split(text, maxsplit=1)[0].split() if w]
+    while words and words[0] in _ARTICLES:
+        words = words[1:]
+    colour: list[str] = []
+    for i, w in enumerate(words[:-1]):  # the last word is the head noun's
+        if w in _COLOURS or (w in _TONES and words[i + 1] in _COLOURS):
+            colour.append(w)
+        elif colour or w not in _MODIFIERS:
+            break
+    return " ".join(colour) or None
+
+
 def is_description(goal_text: str) -> bool:
     """Does the goal say more than its object (attributes, relations, a room)?"""
     return head_noun(goal_text) != " ".join(_words(goal_text))

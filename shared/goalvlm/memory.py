@@ -19,6 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from goalvlm.appearance import colour_distance, goal_colour
+
 
 class _Encoder(Protocol):
     def encode(self, texts: list[str] | str) -> np.ndarray: ...
@@ -35,6 +37,9 @@ class MemoryEntry:
     rejected: bool = False
     first_step: int | None = None
     last_step: int | None = None
+    # mean RGB its masks showed (``goalvlm.appearance.mask_colour``) over the sightings that had an image
+    colour: tuple[float, float, float] | None = None
+    colour_count: int = 0
     embedding: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False, compare=False)
 
     @property
@@ -45,7 +50,8 @@ class MemoryEntry:
         return {
             "entry_id": self.entry_id, "label": self.label, "x": self.x, "y": self.y, "score": self.score,
             "count": self.count, "rejected": self.rejected, "first_step": self.first_step,
-            "last_step": self.last_step,
+            "last_step": self.last_step, "colour": None if self.colour is None else list(self.colour),
+            "colour_count": self.colour_count,
         }
 
 
@@ -100,11 +106,12 @@ class ObjectMemory:
 
     def add(
         self, label: str, x: float, y: float, score: float, step: int | None = None, count: int = 1,
-        rejected: bool = False,
+        rejected: bool = False, colour: np.ndarray | tuple[float, float, float] | None = None,
     ) -> MemoryEntry | None:
         """Store one sighting (or ``count`` merged ones). Returns the entry it went into, or ``None`` when
         the score is below ``min_score``. Same-label entries within ``merge_radius_m`` merge: count-weighted
-        mean position, max score, summed count; a rejected entry stays rejected."""
+        mean position and colour, max score, summed count; a rejected entry stays rejected. ``colour`` is
+        the RGB the sighting's mask showed (None: no image)."""
         label = _normalise_label(label)
         if not label:
             raise ValueError("a memory label must be a non-empty string")
@@ -114,22 +121,36 @@ class ObjectMemory:
             raise ValueError(f"score must be in [0, 1], got {score}")
         if count < 1:
             raise ValueError(f"count must be >= 1, got {count}")
+        rgb = None
+        if colour is not None:
+            rgb = tuple(float(c) for c in np.asarray(colour, dtype=np.float64).reshape(-1))
+            if len(rgb) != 3 or not all(math.isfinite(c) and 0.0 <= c <= 255.0 for c in rgb):
+                raise ValueError(f"colour must be an RGB triple in [0, 255], got {colour}")
         if score < self.min_score:
             return None
-        return self._insert(label, float(x), float(y), float(score), step, count, rejected)
+        return self._insert(label, float(x), float(y), float(score), step, count, rejected, rgb, count)
 
     def _insert(
-        self, label: str, x: float, y: float, score: float, step: int | None, count: int, rejected: bool
+        self, label: str, x: float, y: float, score: float, step: int | None, count: int, rejected: bool,
+        colour: tuple[float, float, float] | None = None, colour_count: int = 0,
     ) -> MemoryEntry:
+        if colour is None or colour_count <= 0:
+            colour, colour_count = None, 0
         entry = self._nearest_same_label(label, x, y)
         if entry is None:
             entry = MemoryEntry(
                 entry_id=self._next_id, label=label, x=x, y=y, score=score, count=count,
                 rejected=rejected, first_step=step, last_step=step, embedding=self._embed(label),
+                colour=colour, colour_count=colour_count,
             )
             self._entries[entry.entry_id] = entry
             self._next_id += 1
             return entry
+        if colour is not None:
+            seen, old = entry.colour_count, entry.colour or (0.0, 0.0, 0.0)
+            entry.colour = tuple((o * seen + c * colour_count) / (seen + colour_count)
+                                 for o, c in zip(old, colour, strict=True))
+            entry.colour_count = seen + colour_count
         total = entry.count + count
         entry.x = (entry.x * entry.count + x * count) / total
         entry.y = (entry.y * entry.count + y * count) / total
@@ -173,8 +194,11 @@ class ObjectMemory:
         with a bed beside it, of the eight seen), then by score. Approach then confirms or rejects them."""
         return [e for _, e in self.head_noun_ranked(goal_text)]
 
-    def head_noun_ranked(self, goal_text: str) -> list[tuple[int, MemoryEntry]]:
-        """``query_head_noun`` with each entry's support (how many of the other named labels are near it)."""
+    def head_noun_ranked(self, goal_text: str, colour_rank: bool = False) -> list[tuple[int, MemoryEntry]]:
+        """``query_head_noun`` with each entry's support (how many of the other named labels are near it).
+        ``colour_rank``: among entries of equal support, the one whose remembered colour is nearest the
+        colour the description names comes first (``goalvlm.appearance``; entries never seen in colour
+        last), then the score."""
         text = f" {_normalise_label(goal_text)} "
         positions = {}
         for e in self._entries.values():
@@ -193,8 +217,17 @@ class ObjectMemory:
             return len({m.label for m in landmarks
                         if math.hypot(m.x - entry.x, m.y - entry.y) <= self.relation_radius_m})
 
+        named = goal_colour(goal_text) if colour_rank else None
+
+        def colour_gap(entry: MemoryEntry) -> float:
+            if named is None:
+                return 0.0
+            if entry.colour is None:
+                return math.inf
+            return colour_distance(np.asarray(entry.colour), named)
+
         ranked = [(support(e), e) for e in hits]
-        ranked.sort(key=lambda item: (-item[0], -item[1].score, item[1].entry_id))
+        ranked.sort(key=lambda item: (-item[0], colour_gap(item[1]), -item[1].score, item[1].entry_id))
         return ranked
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:
@@ -218,7 +251,8 @@ class ObjectMemory:
             return
         for e in sorted(other._entries.values(), key=lambda e: e.entry_id):
             # the teammate already judged these confident: its own min_score applied
-            kept = self._insert(e.label, e.x, e.y, e.score, e.first_step, e.count, e.rejected)
+            kept = self._insert(e.label, e.x, e.y, e.score, e.first_step, e.count, e.rejected, e.colour,
+                                e.colour_count)
             if e.last_step is not None:
                 kept.last_step = e.last_step if kept.last_step is None else max(kept.last_step, e.last_step)
 
@@ -238,6 +272,8 @@ class ObjectMemory:
                      min_score=data["min_score"])
         for raw in data["entries"]:
             entry = MemoryEntry(**raw)
+            if entry.colour is not None:
+                entry.colour = tuple(float(c) for c in entry.colour)
             entry.label = _normalise_label(entry.label)
             entry.embedding = memory._embed(entry.label)
             if entry.entry_id in memory._entries:

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from goalvlm.actions import Action
+from goalvlm.appearance import mask_colour
 from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, explored_window, extract_frontiers, keep_candidates
@@ -266,7 +267,8 @@ class NavigationAgent:
         ranked = [(v, e) for v, e in self.memory.ranked(self.state.goal_text) if e.entry_id not in self._leads_dropped]
         ratio = self.cfg.policy.memory_nearest_ratio
         if not ranked:
-            heads = [(s, e) for s, e in self.memory.head_noun_ranked(self.state.goal_text)
+            heads = [(s, e) for s, e in self.memory.head_noun_ranked(self.state.goal_text,
+                                                                      self.cfg.policy.memory_colour_rank)
                      if e.entry_id not in self._leads_dropped]
             self.memory_candidates = self._description_leads(heads)[:1]
         elif ratio is None:
@@ -512,6 +514,7 @@ class NavigationAgent:
         this step (the goal's), keyed by ``id(detection)``, so no mask is projected twice."""
         if self.memory is None:
             return
+        with_colour = self.cfg.policy.memory_colour_rank and obs.rgb is not None
         for det in detections:
             if det.score < self.cfg.goal.detection_threshold:
                 continue
@@ -522,7 +525,8 @@ class NavigationAgent:
             if goal_obs is None or not goal_obs.accepted:
                 continue
             x, y = goal_obs.centroid_world
-            self.memory.add(det.prompt, x, y, min(1.0, float(det.score)), step=obs.step)
+            colour = mask_colour(obs.rgb, det.mask) if with_colour else None
+            self.memory.add(det.prompt, x, y, min(1.0, float(det.score)), step=obs.step, colour=colour)
 
     def _step_confidence(self, best_goal: Detection | None) -> float:
         """``c_t``: the reasoner's gate (is the target plausibly here) or, without reasoning, the detector."""
