@@ -151,21 +151,25 @@ def test_of_several_remembered_instances_a_description_picks_the_one_beside_what
 
 def test_of_several_remembered_books_a_description_walks_first_to_the_one_of_its_colour(encoder):
     mem = ObjectMemory(encoder, relation_radius_m=2.0)
-    red = mem.add("book", 0.0, 0.0, 0.9, colour=(170, 30, 30))
-    yellow = mem.add("book", 5.0, 0.0, 0.5, colour=(200, 175, 45))
-    unseen = mem.add("book", 9.0, 0.0, 0.95)  # remembered without an image: no colour
+    red = mem.add("book", 0.0, 0.0, 0.9, colour=(170, 30, 30))  # ~100 from the named yellow
+    yellow = mem.add("book", 5.0, 0.0, 0.5, colour=(200, 175, 45))  # ~35: the survey's yellow is brighter
+    unseen = mem.add("book", 9.0, 0.0, 0.8)  # remembered without an image: no colour, no penalty
     for x in (0.5, 5.5, 9.5):
         mem.add("bookshelf", x, 0.5, 0.9)
     goal = "the yellow book on the bookshelf in the bedroom"
-    assert [e.entry_id for e in mem.query_head_noun(goal)] == [unseen.entry_id, red.entry_id, yellow.entry_id]
-    ranked = mem.head_noun_ranked(goal, colour_rank=True)
-    assert [e.entry_id for _, e in ranked] == [yellow.entry_id, red.entry_id, unseen.entry_id]
+    assert [e.entry_id for e in mem.query_head_noun(goal)] == [red.entry_id, unseen.entry_id, yellow.entry_id]
+    ranked = mem.head_noun_ranked(goal, colour_weight=0.01)
+    assert [e.entry_id for _, e in ranked] == [unseen.entry_id, yellow.entry_id, red.entry_id]
+    # a weight is a trade: a slight colour preference does not outweigh a much better detection
+    assert mem.head_noun_ranked(goal, colour_weight=0.001)[0][1].entry_id == red.entry_id
     # the named labels still come first: a red book by the bookshelf beats a yellow one without
     alone = mem.add("book", 20.0, 0.0, 0.6, colour=(210, 185, 40))
-    assert mem.head_noun_ranked(goal, colour_rank=True)[-1][1].entry_id == alone.entry_id
+    assert mem.head_noun_ranked(goal, colour_weight=0.01)[-1][1].entry_id == alone.entry_id
     # a description without a colour the tables know ranks by score as before
     plain = "the natural wood book on the bookshelf in the bedroom"
-    assert mem.head_noun_ranked(plain, colour_rank=True) == mem.head_noun_ranked(plain)
+    assert mem.head_noun_ranked(plain, colour_weight=0.01) == mem.head_noun_ranked(plain)
+    with pytest.raises(ValueError):
+        mem.head_noun_ranked(goal, colour_weight=-0.1)
 
 
 def test_an_entrys_colour_is_the_mean_of_its_sightings_and_survives_merge_and_round_trip(encoder):

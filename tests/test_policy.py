@@ -862,13 +862,13 @@ def test_near_the_start_of_a_subtask_the_distance_term_weighs_start_distance_wei
     assert pick() == far.frontier_id  # off: distance_weight throughout
 
 
-@pytest.mark.parametrize("colour_rank", [False, True])
-def test_a_description_walks_first_to_the_remembered_instance_whose_colour_it_names(colour_rank):
+@pytest.mark.parametrize("colour_weight", [0.0, 0.01])
+def test_a_description_walks_first_to_the_remembered_instance_whose_colour_it_names(colour_weight):
     from goalvlm.memory import ObjectMemory
     from goalvlm.text import get_text_encoder
 
     cfg = small_cfg("goalvlm")
-    cfg.policy.memory_colour_rank = colour_rank
+    cfg.policy.memory_colour_weight = colour_weight
     memory = ObjectMemory(get_text_encoder())
     red = memory.add("book", -2.5, -1.5, 0.95, colour=(180, 35, 35))  # the better detection, another colour
     detector = GoalBoxDetector(len(world_boxes()), label="book")
@@ -879,9 +879,9 @@ def test_a_description_walks_first_to_the_remembered_instance_whose_colour_it_na
     obs.rgb[detector.ids == detector.goal_id] = (215, 185, 45)  # the box is a yellow "book"
     agent.perceive(obs)
     yellow = next(e for e in memory.entries if e is not red)
-    if colour_rank:
+    if colour_weight:
         assert yellow.colour is not None and np.allclose(yellow.colour, (215, 185, 45))
     else:
         assert yellow.colour is None  # nothing is kept that nothing uses
     agent.start_subtask("the yellow book on the shelf in the kitchen")
-    assert agent._memory_goal is (yellow if colour_rank else red)
+    assert agent._memory_goal is (yellow if colour_weight else red)

@@ -235,10 +235,11 @@ class PolicyConfig(_Section):
     # Against off, train 0-15 / 16-31 chains: SR 0.773 -> 0.763 / 0.794 -> 0.732, SPL 0.353 -> 0.356 / 0.357 ->
     # 0.328 (paired first differing subtasks +1 / -0, SPL sum +0.22 / +0 / -3, -0.40): not the default
     memory_reasoner_rank: bool = False
-    # remember the colour each instance's masks show (needs RGB), and among remembered instances of a
-    # description's head noun that the named labels rank alike, walk first to the one whose colour is nearest
-    # the colour the description names ("the yellow book": not the red one; goalvlm.appearance)
-    memory_colour_rank: bool = False
+    # > 0: remember the colour each instance's masks show (needs RGB; goalvlm.appearance), and rank the
+    # remembered instances of a description's head noun that the named labels rank alike by their detection
+    # score less this much per unit of distance (L*a*b*, lightness halved) between their colour and the one
+    # the description names ("the yellow book": not the red one; unrelated colours are ~50 apart). 0: off
+    memory_colour_weight: float = Field(0.0, ge=0.0)
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
     # to the next best one not yet dropped, up to this many in all (1: explore after the first; a wrong lead
     # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, README). 3

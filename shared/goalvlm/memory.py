@@ -194,11 +194,11 @@ class ObjectMemory:
         with a bed beside it, of the eight seen), then by score. Approach then confirms or rejects them."""
         return [e for _, e in self.head_noun_ranked(goal_text)]
 
-    def head_noun_ranked(self, goal_text: str, colour_rank: bool = False) -> list[tuple[int, MemoryEntry]]:
+    def head_noun_ranked(self, goal_text: str, colour_weight: float = 0.0) -> list[tuple[int, MemoryEntry]]:
         """``query_head_noun`` with each entry's support (how many of the other named labels are near it).
-        ``colour_rank``: among entries of equal support, the one whose remembered colour is nearest the
-        colour the description names comes first (``goalvlm.appearance``; entries never seen in colour
-        last), then the score."""
+        ``colour_weight`` > 0: among entries of equal support, rank by the score less ``colour_weight`` times
+        the distance of the entry's remembered colour from the colour the description names
+        (``goalvlm.appearance``; no penalty for an entry never seen in colour)."""
         text = f" {_normalise_label(goal_text)} "
         positions = {}
         for e in self._entries.values():
@@ -217,17 +217,17 @@ class ObjectMemory:
             return len({m.label for m in landmarks
                         if math.hypot(m.x - entry.x, m.y - entry.y) <= self.relation_radius_m})
 
-        named = goal_colour(goal_text) if colour_rank else None
+        if not colour_weight >= 0:
+            raise ValueError(f"colour_weight must be >= 0, got {colour_weight}")
+        named = goal_colour(goal_text) if colour_weight > 0 else None
 
-        def colour_gap(entry: MemoryEntry) -> float:
-            if named is None:
-                return 0.0
-            if entry.colour is None:
-                return math.inf
-            return colour_distance(np.asarray(entry.colour), named)
+        def ranking_score(entry: MemoryEntry) -> float:
+            if named is None or entry.colour is None:
+                return entry.score
+            return entry.score - colour_weight * colour_distance(np.asarray(entry.colour), named)
 
         ranked = [(support(e), e) for e in hits]
-        ranked.sort(key=lambda item: (-item[0], colour_gap(item[1]), -item[1].score, item[1].entry_id))
+        ranked.sort(key=lambda item: (-item[0], -ranking_score(item[1]), item[1].entry_id))
         return ranked
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:

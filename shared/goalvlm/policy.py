@@ -268,7 +268,7 @@ class NavigationAgent:
         ratio = self.cfg.policy.memory_nearest_ratio
         if not ranked:
             heads = [(s, e) for s, e in self.memory.head_noun_ranked(self.state.goal_text,
-                                                                      self.cfg.policy.memory_colour_rank)
+                                                                      self.cfg.policy.memory_colour_weight)
                      if e.entry_id not in self._leads_dropped]
             self.memory_candidates = self._description_leads(heads)[:1]
         elif ratio is None:
@@ -514,7 +514,7 @@ class NavigationAgent:
         this step (the goal's), keyed by ``id(detection)``, so no mask is projected twice."""
         if self.memory is None:
             return
-        with_colour = self.cfg.policy.memory_colour_rank and obs.rgb is not None
+        with_colour = self.cfg.policy.memory_colour_weight > 0 and obs.rgb is not None
         for det in detections:
             if det.score < self.cfg.goal.detection_threshold:
                 continue

@@ -85,7 +85,7 @@ def build_world(cfg: GoalVLMConfig, episode, scene=None):
     scene = scene if scene is not None else episode.load_scene()
     # the sim detector answers from the instance ids and never looks at the image: skip the shading unless
     # the memory keeps the colours objects show
-    color = cfg.detector.backend != "sim" or (cfg.policy.memory_colour_rank and cfg.policy.use_memory)
+    color = cfg.detector.backend != "sim" or (cfg.policy.memory_colour_weight > 0 and cfg.policy.use_memory)
     return World(scene, cfg, num_agents=len(episode.start_poses), seed=episode.seed,
                  start_poses=episode.start_poses, color=color)
 
