@@ -2,9 +2,11 @@
 
 A description ("the yellow book on the bookshelf in the bedroom") names one instance, but a text-prompted
 detector asked for the landmark "book" scores every book alike, so the object memory holds several books
-and cannot say which one is meant. The RGB image can: each remembered instance keeps the colour its
-masks showed (``mask_colour``), and the instances of the description's head noun are ranked by how close
-that colour is to the named one (``colour_distance``).
+and cannot say which one is meant. The RGB image helps: each remembered instance keeps the colour its
+masks showed (``mask_colour``), and the detection score of each instance of the description's head noun is
+lowered by how far that colour is from the named one (``colour_distance``; ``ObjectMemory.head_noun_ranked``
+with ``policy.memory_colour_weight``). A penalty, not a key before the score: the score is the stronger cue
+(most wrong candidates are weak detections), the colour the tie-breaker between good ones.
 
 * **Named colours** come from matplotlib's colour tables (the xkcd colour survey's 949 names, then CSS4):
   general knowledge of what "navy" or "beige" looks like, not the simulator's palette. A colour word the
