@@ -60,9 +60,7 @@ def named_rgb(name: str) -> np.ndarray | None:
     table = _colour_table()
     rgb = table.get(key)
     if rgb is None:
-        rgb = table.get(key.replace(" ", ""))  # CSS4 writes "lightgrey"
-    if rgb is None and "grey" in key:
-        rgb = table.get(key.replace("grey", "gray"))
+        rgb = table.get(key.replace(" ", ""))  # CSS4 writes "lightgrey" (every "gray" name has a "grey" twin)
     return None if rgb is None else np.asarray(rgb, dtype=np.float64) * 255.0
 
 

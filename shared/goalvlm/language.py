@@ -39,14 +39,18 @@ def _words(text: str) -> list[str]:
     return re.findall(r"[a-z0-9]+(?:[-'][a-z0-9]+)*", text.lower())
 
 
+def _first_phrase(goal_text: str) -> list[str]:
+    """The words of the goal's first noun phrase (cut at the first relation), without leading articles."""
+    words = _RELATION_RE.split(" ".join(_words(goal_text)), maxsplit=1)[0].split()
+    while words and words[0] in _ARTICLES:
+        words = words[1:]
+    return words
+
+
 def head_noun(goal_text: str) -> str:
     """The object a goal names: the goal's first noun phrase without articles and leading modifiers.
     A bare category ("coffee table") comes back unchanged (normalised)."""
-    text = " ".join(_words(goal_text))
-    phrase = _RELATION_RE.split(text, maxsplit=1)[0]
-    words = [w for w in phrase.split() if w]
-    while words and words[0] in _ARTICLES:
-        words = words[1:]
+    words = _first_phrase(goal_text)
     while len(words) > 1:
         first, second = words[0], words[1]
         if first in _MODIFIERS or (first in _TONES and second in _COLOURS):
@@ -54,17 +58,14 @@ def head_noun(goal_text: str) -> str:
         else:
             break
     if not words:  # nothing but a relation ("on the table"): the whole text is all there is
-        return text
+        return " ".join(_words(goal_text))
     return " ".join(words)
 
 
 def named_colour_phrase(goal_text: str) -> str | None:
     """The colour a goal gives its object: the colour words (with a tone, "light blue") among the modifiers
     in front of the head noun; None when there are none. "the red cushion on the grey sofa" -> "red"."""
-    text = " ".join(_words(goal_text))
-    words = [w for w in _RELATION_RE.split(text, maxsplit=1)[0].split() if w]
-    while words and words[0] in _ARTICLES:
-        words = words[1:]
+    words = _first_phrase(goal_text)
     colour: list[str] = []
     for i, w in enumerate(words[:-1]):  # the last word is the head noun's
         if w in _COLOURS or (w in _TONES and words[i + 1] in _COLOURS):
