@@ -242,9 +242,9 @@ class PolicyConfig(_Section):
     # Lead choices of train 0-31 (80 with several candidates; README): the first one is at the target 43 times
     # by score, 40 with the colour before the score, 48-51 with weights 0.004-0.015. 0.01 against off, train
     # 0-15 chains: SR 0.835 -> 0.845, SPL 0.415 -> 0.431 (whole chains SPL +0.017 [+0.006, +0.030]; first
-    # differing subtasks +2 / -0, +1.41); val 0-49 in the README. Renders the colour image: ~5 % agent steps/s.
-    # Not the default yet: it changes every policy's rows, which were not all rerun with it
-    memory_colour_weight: float = Field(0.0, ge=0.0)
+    # differing subtasks +2 / -0, +1.41); val 0-49 0.749 -> 0.756, 0.313 -> 0.318 (+0.005 [-0.008, +0.018];
+    # first differing +4 / -0). Renders the colour image: ~5 % agent steps/s. The default since 2026-12-21
+    memory_colour_weight: float = Field(0.01, ge=0.0)
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
     # to the next best one not yet dropped, up to this many in all (1: explore after the first; a wrong lead
     # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, README). 3
