@@ -193,7 +193,7 @@ class PolicyConfig(_Section):
     name: str = "goalvlm"  # goalvlm | nearest-frontier | random
     # w in U = (1-w) s_vlm + w v_ucb. 0.15 against 0.35, train 0-15 / 16-31: SR 0.784 -> 0.814 / 0.773 -> 0.711,
     # SPL 0.328 -> 0.326 / 0.330 -> 0.289: no gain that holds. 0 (no value map in U), train 0-31 chains: SR 0.778
-    # -> 0.753, SPL 0.329 -> 0.328, although per choice the UCB points away from the goal (README, Results)
+    # -> 0.753, SPL 0.329 -> 0.328, although per choice the UCB points away from the goal (docs/results.md)
     vlm_weight_complement: float = 0.35
     replan_period_steps: int = 10
     use_reasoning: bool = True
@@ -239,7 +239,7 @@ class PolicyConfig(_Section):
     # remembered instances of a description's head noun that the named labels rank alike by their detection
     # score less this much per unit of distance (L*a*b*, lightness halved) between their colour and the one
     # the description names ("the yellow book": not the red one; unrelated colours are ~50 apart). 0: off.
-    # Lead choices of train 0-31 (80 with several candidates; README): the first one is at the target 43 times
+    # Lead choices of train 0-31 (80 with several candidates; docs/results.md): the first one is at the target 43 times
     # by score, 40 with the colour before the score, 48-51 with weights 0.004-0.015. 0.01 against off, train
     # 0-15 chains: SR 0.835 -> 0.845, SPL 0.415 -> 0.431 (whole chains SPL +0.017 [+0.006, +0.030]; first
     # differing subtasks +2 / -0, +1.41); val 0-49 0.749 -> 0.756, 0.313 -> 0.318 (+0.005 [-0.008, +0.018];
@@ -247,7 +247,7 @@ class PolicyConfig(_Section):
     memory_colour_weight: float = Field(0.01, ge=0.0)
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
     # to the next best one not yet dropped, up to this many in all (1: explore after the first; a wrong lead
-    # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, README). 3
+    # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, docs/results.md). 3
     # against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398 (paired whole chains SPL
     # +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
     memory_max_leads: int = Field(3, ge=1)
