@@ -152,3 +152,19 @@ def test_a_tiny_scene_still_gets_a_valid_chain():
     ep = episode_from_scene(make_box_room_scene(), "test", 0, num_agents=1)
     assert MIN_TASKS <= len(ep.tasks) <= MAX_TASKS
     assert {i for t in ep.tasks for i in t.instance_ids} <= {1, 2, 3, 4}
+
+
+def test_every_team_size_plays_the_same_episode():
+    # an ablation of the team size must compare the same chains from the same starts: N=1 is N=2's first
+    # agent, N=3 is N=2 and a teammate next to them
+    two = generate_episode("val", 5, num_agents=2)
+    one = generate_episode("val", 5, num_agents=1)
+    three = generate_episode("val", 5, num_agents=3)
+    assert one.to_json()["tasks"] == two.to_json()["tasks"] == three.to_json()["tasks"]
+    assert one.start_poses == two.start_poses[:1] and three.start_poses[:2] == two.start_poses
+    x0, y0, _ = two.start_poses[0]
+    nav = NavigationGrid(two.load_scene())
+    x, y, _ = three.start_poses[2]
+    assert 2 * nav.agent_radius + 0.05 <= math.hypot(x - x0, y - y0) <= 1.0
+    assert all(math.hypot(x - px, y - py) >= 2 * nav.agent_radius + 0.05 for px, py, _ in two.start_poses)
+    assert nav.component_at(x, y) == nav.component_at(x0, y0)

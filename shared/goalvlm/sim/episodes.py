@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from goalvlm.sim.navigation import NavigationGrid
-from goalvlm.sim.world import place_agents
+from goalvlm.sim.world import add_teammates, place_agents
 
 FORMAT = "goalvlm.episode"
 VERSION = 1
@@ -69,6 +69,8 @@ SPLIT_SCENE_SEEDS: dict[str, tuple[int, int]] = {"train": (0, 10_000), "val": (1
 SPLIT_CODES = {"train": 1, "val": 2, "test": 3}
 KINDS = ("object", "description")
 MIN_TASKS, MAX_TASKS = 5, 7
+EPISODE_TEAM_SIZE = 2  # the team the tasks and starts are drawn for; other sizes share its episode
+TEAMMATE_STREAM = 1  # the random stream of the teammates a team larger than EPISODE_TEAM_SIZE adds
 NON_TARGET_CATEGORIES = frozenset({"door", "window"})
 HOUSE_GENERATOR = "goalvlm.sim.house"
 NEAR_M = 2.0  # consecutive targets closer than this are drawn 10x less often
@@ -308,6 +310,8 @@ def episode_from_scene(
     """Sample one episode in a given scene (the generator's house, a saved scene, a glb)."""
     if split not in SPLIT_CODES:
         raise ValueError(f"split must be one of {sorted(SPLIT_CODES)}, got {split!r}")
+    if num_agents < 1:
+        raise ValueError(f"need at least one agent, got {num_agents}")
     ep_seed = 0 if seed is None else int(seed)
     rng = np.random.default_rng([SPLIT_CODES[split], int(index), ep_seed])
     nav = nav or NavigationGrid(scene, agent_radius=agent_radius)
@@ -315,7 +319,11 @@ def episode_from_scene(
     if component == 0:
         raise ValueError("the scene has no navigable area")
     reachable = _reachable_targets(scene, nav, component, success_radius_m)
-    starts = place_agents(nav, num_agents, rng, component=component)
+    # every team size plays the same episode: the tasks and the first agents' starts are drawn for a team
+    # of EPISODE_TEAM_SIZE, a smaller team is its first agents, a larger one adds teammates from a stream
+    # of its own (drawn for num_agents, the tasks -- which follow the starts in one stream -- would differ
+    # between N=1 and N=2, and an ablation of the team size would compare different episodes)
+    starts = place_agents(nav, EPISODE_TEAM_SIZE, rng, component=component)
     room = scene.room_at(starts[0][0], starts[0][1]) if hasattr(scene, "room_at") else None
     num_tasks = int(rng.integers(MIN_TASKS, MAX_TASKS + 1))
     # targets that any agent would already satisfy (with some margin) from where it starts
@@ -323,6 +331,11 @@ def episode_from_scene(
                            if nav.distance_to_instances(x, y, [i]) <= success_radius_m + 0.5)
     tasks = sample_tasks(scene, sorted(reachable), rng, num_tasks, start_xy=starts[0][:2],
                          start_room=room.room_id if room else -1, near_start=near_start)
+    if num_agents <= len(starts):
+        starts = starts[:num_agents]
+    else:
+        more = np.random.default_rng([SPLIT_CODES[split], int(index), ep_seed, TEAMMATE_STREAM])
+        starts = add_teammates(nav, starts, num_agents, more, component=component)
     info: dict[str, Any] = {}
     if with_geodesics:
         info["start_geodesic_m"] = [round(nav.geodesic_distance(starts[0][:2], t.instance_ids, success_radius_m), 3)

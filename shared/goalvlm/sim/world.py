@@ -93,22 +93,43 @@ def place_agents(nav: NavigationGrid, num_agents: int, rng: np.random.Generator,
     comp = nav.largest_component() if component is None else component
     if comp == 0:
         raise ValueError("the scene has no navigable area to place agents on")
-    min_gap = 2.0 * nav.agent_radius + 0.05
     for _ in range(max_tries):
         x0, y0 = nav.random_navigable_point(rng, comp)
-        poses = [(x0, y0, float(rng.uniform(-math.pi, math.pi)))]
-        for _ in range(max_tries):
-            if len(poses) == num_agents:
-                break
-            ang, r = rng.uniform(0, 2 * math.pi), rng.uniform(min_gap, max(spread_m, min_gap * 1.01))
-            x, y = x0 + r * math.cos(ang), y0 + r * math.sin(ang)
-            if nav.component_at(x, y) != comp:
-                continue
-            if all(math.hypot(x - px, y - py) >= min_gap for px, py, _ in poses):
-                poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+        poses = _place_teammates(nav, [(x0, y0, float(rng.uniform(-math.pi, math.pi)))], num_agents, rng,
+                                 spread_m, comp, max_tries)
         if len(poses) == num_agents:
             return [(float(x), float(y), float(wrap_angle(t))) for x, y, t in poses]
     raise ValueError(f"could not place {num_agents} agents within {spread_m} m of each other")
+
+
+def add_teammates(nav: NavigationGrid, poses: Sequence[tuple[float, float, float]], num_agents: int,
+                  rng: np.random.Generator, spread_m: float = 1.0, component: int | None = None,
+                  max_tries: int = 2000) -> list[tuple[float, float, float]]:
+    """``poses`` and more agents placed as ``place_agents`` places them (within ``spread_m`` of the first
+    pose), up to ``num_agents`` in all; the given poses are kept as they are."""
+    if not poses:
+        raise ValueError("need the first agent's pose to place teammates around")
+    comp = nav.component_at(poses[0][0], poses[0][1]) if component is None else component
+    out = _place_teammates(nav, list(poses), num_agents, rng, spread_m, comp, max_tries)
+    if len(out) < num_agents:
+        raise ValueError(f"could not place {num_agents} agents within {spread_m} m of each other")
+    return [(float(x), float(y), float(wrap_angle(t))) for x, y, t in out]
+
+
+def _place_teammates(nav: NavigationGrid, poses: list, num_agents: int, rng: np.random.Generator, spread_m: float,
+                     comp: int, max_tries: int) -> list:
+    min_gap = 2.0 * nav.agent_radius + 0.05
+    x0, y0 = poses[0][0], poses[0][1]
+    for _ in range(max_tries):
+        if len(poses) >= num_agents:
+            break
+        ang, r = rng.uniform(0, 2 * math.pi), rng.uniform(min_gap, max(spread_m, min_gap * 1.01))
+        x, y = x0 + r * math.cos(ang), y0 + r * math.sin(ang)
+        if nav.component_at(x, y) != comp:
+            continue
+        if all(math.hypot(x - px, y - py) >= min_gap for px, py, _ in poses):
+            poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+    return poses
 
 
 class World:
@@ -292,5 +313,6 @@ class World:
 
 __all__ = [
     "AGENT_HEIGHT_M", "ActuationNoise", "AgentState", "Observation", "StepResult", "World", "agent_instance_id",
+    "add_teammates",
     "place_agents",
 ]
