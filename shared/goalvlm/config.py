@@ -239,17 +239,18 @@ class PolicyConfig(_Section):
     # remembered instances of a description's head noun that the named labels rank alike by their detection
     # score less this much per unit of distance (L*a*b*, lightness halved) between their colour and the one
     # the description names ("the yellow book": not the red one; unrelated colours are ~50 apart). 0: off.
-    # Lead choices of train 0-31 (80 with several candidates; docs/results.md): the first one is at the target 43 times
-    # by score, 40 with the colour before the score, 48-51 with weights 0.004-0.015. 0.01 against off, train
-    # 0-15 chains: SR 0.835 -> 0.845, SPL 0.415 -> 0.431 (whole chains SPL +0.017 [+0.006, +0.030]; first
-    # differing subtasks +2 / -0, +1.41); val 0-49 0.749 -> 0.756, 0.313 -> 0.318 (+0.005 [-0.008, +0.018];
-    # first differing +4 / -0). Renders the colour image: ~5 % agent steps/s. The default since 2026-12-21
+    # Lead choices of train 0-31 (80 with several candidates; docs/results.md): the first one is at the
+    # target 43 times by score, 40 with the colour before the score, 48-51 with weights 0.004-0.015. 0.01
+    # against off, train 0-15 chains: SR 0.835 -> 0.845, SPL 0.415 -> 0.431 (whole chains SPL +0.017
+    # [+0.006, +0.030]; first differing subtasks +2 / -0, +1.41); val 0-49 0.749 -> 0.756, 0.313 -> 0.318
+    # (+0.005 [-0.008, +0.018]; first differing +4 / -0). Renders the colour image: ~5 % agent steps/s. The
+    # default since 2026-12-21
     memory_colour_weight: float = Field(0.01, ge=0.0)
     # remembered instances walked to per subtask: after one is rejected up close (or found unreachable), walk
     # to the next best one not yet dropped, up to this many in all (1: explore after the first; a wrong lead
-    # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one, docs/results.md). 3
-    # against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398 (paired whole chains SPL
-    # +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
+    # is the costliest start of a later subtask, SPL 0.03-0.18 against ~0.5 with a right one,
+    # docs/results.md). 3 against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398
+    # (paired whole chains SPL +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
     memory_max_leads: int = Field(3, ge=1)
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected

@@ -335,7 +335,7 @@ def episode_from_scene(
         starts = starts[:num_agents]
     else:
         more = np.random.default_rng([SPLIT_CODES[split], int(index), ep_seed, TEAMMATE_STREAM])
-        starts = add_teammates(nav, starts, num_agents, more, component=component)
+        starts = add_teammates(nav, starts, num_agents, more)
     info: dict[str, Any] = {}
     if with_geodesics:
         info["start_geodesic_m"] = [round(nav.geodesic_distance(starts[0][:2], t.instance_ids, success_radius_m), 3)

@@ -98,26 +98,32 @@ def place_agents(nav: NavigationGrid, num_agents: int, rng: np.random.Generator,
         poses = _place_teammates(nav, [(x0, y0, float(rng.uniform(-math.pi, math.pi)))], num_agents, rng,
                                  spread_m, comp, max_tries)
         if len(poses) == num_agents:
-            return [(float(x), float(y), float(wrap_angle(t))) for x, y, t in poses]
+            return _as_poses(poses)
     raise ValueError(f"could not place {num_agents} agents within {spread_m} m of each other")
 
 
 def add_teammates(nav: NavigationGrid, poses: Sequence[tuple[float, float, float]], num_agents: int,
-                  rng: np.random.Generator, spread_m: float = 1.0, component: int | None = None,
+                  rng: np.random.Generator, spread_m: float = 1.0,
                   max_tries: int = 2000) -> list[tuple[float, float, float]]:
     """``poses`` and more agents placed as ``place_agents`` places them (within ``spread_m`` of the first
-    pose), up to ``num_agents`` in all; the given poses are kept as they are."""
+    pose, on its connected component), up to ``num_agents`` in all; the given poses are kept as they are."""
     if not poses:
         raise ValueError("need the first agent's pose to place teammates around")
-    comp = nav.component_at(poses[0][0], poses[0][1]) if component is None else component
+    comp = nav.component_at(poses[0][0], poses[0][1])
     out = _place_teammates(nav, list(poses), num_agents, rng, spread_m, comp, max_tries)
     if len(out) < num_agents:
         raise ValueError(f"could not place {num_agents} agents within {spread_m} m of each other")
-    return [(float(x), float(y), float(wrap_angle(t))) for x, y, t in out]
+    return _as_poses(out)
+
+
+def _as_poses(poses: list) -> list[tuple[float, float, float]]:
+    return [(float(x), float(y), float(wrap_angle(t))) for x, y, t in poses]
 
 
 def _place_teammates(nav: NavigationGrid, poses: list, num_agents: int, rng: np.random.Generator, spread_m: float,
                      comp: int, max_tries: int) -> list:
+    """Appends poses around ``poses[0]`` to ``poses`` (in place) until there are ``num_agents`` or the tries
+    run out."""
     min_gap = 2.0 * nav.agent_radius + 0.05
     x0, y0 = poses[0][0], poses[0][1]
     for _ in range(max_tries):
