@@ -33,7 +33,7 @@ def test_eval_writes_results_csv_report_and_pictures(run_dir):
     assert all(int(r["steps"]) <= 6 for r in rows)
     report = (out / "report.md").read_text()
     for heading in ("Main results", "Success categories", "Failure breakdown", "Per-category SR",
-                    "SR by subtask position"):
+                    "SR by subtask position", "Search phases"):
         assert heading in report
     assert (out / "figures" / "sr_per_category.png").stat().st_size > 0
     episode = json.loads(next((out / "episodes").glob("*.json")).read_text())
@@ -140,3 +140,41 @@ def test_paired_compare_takes_each_episodes_first_differing_subtask_only(tmp_pat
     assert chain_differences(tmp_path / "a", tmp_path / "a")["SPL_ci95"] == (0.0, 0.0)
     with pytest.raises(ValueError, match="no episodes"):
         first_divergences(tmp_path / "a", tmp_path / "missing")
+
+
+def test_search_phases_are_recorded_in_order_on_a_found_target():
+    import dataclasses
+
+    from goalvlm.evaluation.runner import config_for, run_episode
+    from goalvlm.sim.episodes import generate_episode
+
+    cfg = config_for({"split": "train", "agents": 2})
+    cfg.policy.step_budget = 60
+    episode = generate_episode("train", 43, num_agents=2)  # the first target is in view from the start
+    episode = dataclasses.replace(episode, tasks=list(episode.tasks)[:1])
+    result, _ = run_episode(episode, cfg)
+    subtask = result.subtasks[0]
+    phases = subtask.extra
+    assert subtask.success
+    assert 1 <= phases["first_sight_step"] <= phases["confirmed_step"] <= subtask.steps
+    assert phases["first_goal_detection_step"] <= phases["confirmed_step"]
+
+
+def test_search_phases_table_counts_stops_elsewhere_and_budget_runs_apart():
+    from goalvlm.evaluation.report import search_phases_lines
+
+    def subtask(success, stop_reason, steps, sight, confirmed):
+        return {"success": success, "stop_reason": stop_reason, "steps": steps,
+                "extra": {"first_sight_step": sight, "first_goal_detection_step": sight,
+                          "confirmed_step": confirmed}}
+
+    records = [{"subtasks": [subtask(True, "stop", 40, 10, 20), subtask(True, "stop", 60, 20, 24),
+                             subtask(False, "stop", 30, None, 12), subtask(False, "budget", 500, None, None)]},
+               {"subtasks": [{"success": True, "stop_reason": "stop", "steps": 9, "extra": {}}]}]  # no phases
+    text = "\n".join(search_phases_lines(records))
+    assert "Of 4 subtasks: 2 found, 1 ended by a STOP away from every target, 1 by the step budget" in text
+    assert "| start -> a target in view | 2 | 15.0 | 15 |" in text
+    assert "| in view -> goal confirmed | 2 | 7.0 | 7 |" in text
+    assert "| confirmed -> STOP | 2 | 28.0 | 28 |" in text
+    assert search_phases_lines([{"subtasks": [{"success": True, "stop_reason": "stop", "steps": 9,
+                                               "extra": {}}]}]) == []

@@ -7,12 +7,13 @@ import argparse
 import csv
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
 from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
-from goalvlm.metrics import DTG_BANDS, EpisodeResult, aggregate, bootstrap_ci
+from goalvlm.metrics import BUDGET_EXHAUSTED, DTG_BANDS, STOP_CALLED, EpisodeResult, aggregate, bootstrap_ci
 
 SUBTASK_COLUMNS = [
     "episode_id", "position", "category", "kind", "goal_text", "success", "spl", "dtg", "geodesic_start",
@@ -172,6 +173,7 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     if agg.get("path_overhead") is not None:
         out += [f"Path: {agg['path_length']:.2f} m per subtask on average; path overhead {agg['path_overhead']:.2f} "
                 "(team path over the longest single-agent path: what walking at different times costs).", ""]
+    out += search_phases_lines(records)
     out += ["## SR by subtask kind", "", "| kind | n | SR | SPL |", "|---|---|---|---|"]
     for k, v in agg["per_kind"].items():
         out.append(f"| {k} | {v['n']} | {_fmt(v['SR'])} | {_fmt(v['SPL'])} |")
@@ -195,6 +197,38 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     out += ["", "## Definitions", ""]
     out += [f"- **{k}**: {v}" for k, v in agg["definitions"].items()]
     return "\n".join(out) + "\n"
+
+
+def search_phases_lines(records: list[dict[str, Any]]) -> list[str]:
+    """Where the steps of the subtasks go (``goalvlm.evaluation.runner.SearchPhases``), and how the
+    failures ended; nothing for runs recorded before the phases were. "In view -> confirmed" is negative
+    where a confirmation came from fewer pixels of the target than the in-view threshold."""
+    subtasks = [s for r in records for s in r["subtasks"]]
+    recorded = [s for s in subtasks if "confirmed_step" in s.get("extra", {})]
+    if not recorded:
+        return []
+    found = [s for s in recorded if s["success"]]
+    wrong = sum(1 for s in recorded if s["stop_reason"] == STOP_CALLED and not s["success"])
+    budget = sum(1 for s in recorded if s["stop_reason"] == BUDGET_EXHAUSTED)
+    out = ["## Search phases", "",
+           f"Of {len(recorded)} subtasks: {len(found)} found, {wrong} ended by a STOP away from every target, "
+           f"{budget} by the step budget. Steps of the found ones (mean, median):", "",
+           "| phase | subtasks | mean steps | median steps |", "|---|---|---|---|"]
+    spans = [
+        ("start -> a target in view", lambda e, s: e["first_sight_step"]),
+        ("in view -> goal confirmed", lambda e, s: e["confirmed_step"] - e["first_sight_step"]),
+        ("confirmed -> STOP", lambda e, s: s["steps"] - e["confirmed_step"]),
+        ("start -> STOP", lambda e, s: s["steps"]),
+    ]
+    for name, span in spans:
+        values = []
+        for s in found:
+            e = s["extra"]
+            if e.get("first_sight_step") is not None and e.get("confirmed_step") is not None:
+                values.append(span(e, s))
+        if values:
+            out.append(f"| {name} | {len(values)} | {sum(values) / len(values):.1f} | {statistics.median(values):g} |")
+    return out + [""]
 
 
 def compare_table(folders: list[Path]) -> str:

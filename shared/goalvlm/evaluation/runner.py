@@ -23,6 +23,9 @@ from goalvlm.geometry import MapFrame
 from goalvlm.metrics import BUDGET_EXHAUSTED, STOP_CALLED, EpisodeResult, score_subtask
 from goalvlm.policy import AgentObservation, NavigationAgent, Team
 
+# a target "in view" for SearchPhases: a patch of about 6 x 6 pixels of the 160-pixel-wide processed frame
+SIGHT_MIN_PIXELS = 40
+
 
 def episode_id_for(options: dict[str, Any], index: int) -> str:
     seed = options.get("seed")
@@ -134,9 +137,11 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
         geodesic_start = min(world.geodesic_to_goal(i, targets) for i in range(num_agents))
         positions = [[(p[0], p[1]) for p in world.poses]]
         stopper: int | None = None
-        for _ in range(budget):
+        phases = SearchPhases()
+        for step in range(1, budget + 1):
             observations = [_agent_observation(world.observe(i)) for i in range(num_agents)]
             actions = team.step(observations)
+            phases.update(step, observations, targets, team)
             if choice_log:
                 field = None
                 for choice in reversed(choice_log):
@@ -180,6 +185,7 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
                 "goal_detections": sum(s.goal_detections for s in states),
                 "goal_rejections": {k: sum(s.goal_rejections.get(k, 0) for s in states)
                                     for k in sorted({k for s in states for k in s.goal_rejections})},
+                **dataclasses.asdict(phases),
             },
         ))
     if trace is not None:
@@ -194,6 +200,29 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
     result = EpisodeResult(episode_id=episode_id, subtasks=subtasks, scene=scene_name, num_agents=num_agents,
                            seed=episode.seed)
     return result, stats
+
+
+@dataclass
+class SearchPhases:
+    """When, in a subtask's steps (1-based, as ``steps`` counts them), the team first had a target in view,
+    first detected the goal prompt, and first held a confirmed goal (``None``: never). Where a team's steps go
+    -- seeing, confirming, walking -- is what tells a team size or a policy change apart (simulator ground
+    truth: the judge's view, never the policy's)."""
+
+    first_sight_step: int | None = None  # some agent's frame holds SIGHT_MIN_PIXELS of a target instance
+    first_goal_detection_step: int | None = None  # some agent's detector fired on the goal prompt (anything)
+    confirmed_step: int | None = None  # some agent's GoalProjector confirmed a goal (right or wrong)
+
+    def update(self, step: int, observations: list[AgentObservation], targets: list[int], team: Team) -> None:
+        if self.first_sight_step is None and any(
+                o.ground_truth is not None
+                and np.count_nonzero(np.isin(o.ground_truth.instance_ids, targets)) >= SIGHT_MIN_PIXELS
+                for o in observations):
+            self.first_sight_step = step
+        if self.first_goal_detection_step is None and any(a.state.goal_detections for a in team.agents):
+            self.first_goal_detection_step = step
+        if self.confirmed_step is None and any(a.projector.confirmed is not None for a in team.agents):
+            self.confirmed_step = step
 
 
 def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
