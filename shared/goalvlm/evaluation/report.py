@@ -214,20 +214,16 @@ def search_phases_lines(records: list[dict[str, Any]]) -> list[str]:
            f"Of {len(recorded)} subtasks: {len(found)} found, {wrong} ended by a STOP away from every target, "
            f"{budget} by the step budget. Steps of the found ones (mean, median):", "",
            "| phase | subtasks | mean steps | median steps |", "|---|---|---|---|"]
+    timed = [(s["extra"], s) for s in found
+             if s["extra"].get("first_sight_step") is not None and s["extra"].get("confirmed_step") is not None]
     spans = [
-        ("start -> a target in view", lambda e, s: e["first_sight_step"]),
-        ("in view -> goal confirmed", lambda e, s: e["confirmed_step"] - e["first_sight_step"]),
-        ("confirmed -> STOP", lambda e, s: s["steps"] - e["confirmed_step"]),
-        ("start -> STOP", lambda e, s: s["steps"]),
+        ("start -> a target in view", [e["first_sight_step"] for e, _ in timed]),
+        ("in view -> goal confirmed", [e["confirmed_step"] - e["first_sight_step"] for e, _ in timed]),
+        ("confirmed -> STOP", [s["steps"] - e["confirmed_step"] for e, s in timed]),
+        ("start -> STOP", [s["steps"] for _, s in timed]),
     ]
-    for name, span in spans:
-        values = []
-        for s in found:
-            e = s["extra"]
-            if e.get("first_sight_step") is not None and e.get("confirmed_step") is not None:
-                values.append(span(e, s))
-        if values:
-            out.append(f"| {name} | {len(values)} | {sum(values) / len(values):.1f} | {statistics.median(values):g} |")
+    if timed:
+        out += [f"| {name} | {len(v)} | {sum(v) / len(v):.1f} | {statistics.median(v):g} |" for name, v in spans]
     return out + [""]
 
 
