@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 from goalvlm.evaluation.cli import main as eval_main
 from goalvlm.evaluation.cli import run_revision
@@ -178,3 +179,33 @@ def test_search_phases_table_counts_stops_elsewhere_and_budget_runs_apart():
     assert "| confirmed -> STOP | 2 | 28.0 | 28 |" in text
     assert search_phases_lines([{"subtasks": [{"success": True, "stop_reason": "stop", "steps": 9,
                                                "extra": {}}]}]) == []
+
+
+def test_a_stop_elsewhere_records_the_object_nearest_its_goal_point():
+    from goalvlm.evaluation.runner import _stopped_at
+    from goalvlm.sim.scene import ObjectInstance
+
+    class Scene:
+        instances = {1: ObjectInstance(1, "door", 0, np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.1, 2.0])),
+                     2: ObjectInstance(2, "sofa", 0, np.array([3.0, 3.0, 0.0]), np.array([5.0, 4.0, 0.8]))}
+
+    assert _stopped_at(Scene(), (0.5, 0.5)) == {"stopped_at_category": "door", "stopped_at_m": 0.4}
+    assert _stopped_at(Scene(), (4.0, 3.5)) == {"stopped_at_category": "sofa", "stopped_at_m": 0.0}  # inside it
+    assert _stopped_at(Scene(), None) == {}
+
+
+def test_the_stops_elsewhere_table_names_what_was_taken_for_the_goal():
+    from goalvlm.evaluation.report import wrong_stop_lines
+
+    def wrong(category, taken, metres):
+        return {"success": False, "stop_reason": "stop", "category": category,
+                "extra": {"stopped_at_category": taken, "stopped_at_m": metres}}
+
+    records = [{"subtasks": [wrong("glass door", "door", 0.2), wrong("glass door", "door", 0.6),
+                             wrong("bathroom sink", "kitchen sink", 0.1),
+                             {"success": True, "stop_reason": "stop", "category": "sofa", "extra": {}},
+                             {"success": False, "stop_reason": "budget", "category": "sofa", "extra": {}}]}]
+    lines = wrong_stop_lines(records)
+    rows = [line for line in lines if line.startswith("| ") and "---" not in line][1:]
+    assert rows == ["| glass door | door | 2 | 0.40 |", "| bathroom sink | kitchen sink | 1 | 0.10 |"]
+    assert wrong_stop_lines([{"subtasks": [wrong("sofa", "bed", 0.1) | {"extra": {}}]}]) == []

@@ -9,6 +9,7 @@ import json
 import math
 import statistics
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -174,6 +175,7 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
         out += [f"Path: {agg['path_length']:.2f} m per subtask on average; path overhead {agg['path_overhead']:.2f} "
                 "(team path over the longest single-agent path: what walking at different times costs).", ""]
     out += search_phases_lines(records)
+    out += wrong_stop_lines(records)
     out += ["## SR by subtask kind", "", "| kind | n | SR | SPL |", "|---|---|---|---|"]
     for k, v in agg["per_kind"].items():
         out.append(f"| {k} | {v['n']} | {_fmt(v['SR'])} | {_fmt(v['SPL'])} |")
@@ -224,6 +226,25 @@ def search_phases_lines(records: list[dict[str, Any]]) -> list[str]:
     ]
     if timed:
         out += [f"| {name} | {len(v)} | {sum(v) / len(v):.1f} | {statistics.median(v):g} |" for name, v in spans]
+    return out + [""]
+
+
+def wrong_stop_lines(records: list[dict[str, Any]]) -> list[str]:
+    """The STOPs away from every target by what was taken for the goal (``runner._stopped_at``: the object
+    nearest the stopping agent's goal point): look-alikes, a broader kind, or nothing there at all.
+    Nothing for runs recorded before that was."""
+    wrong = [s for r in records for s in r["subtasks"]
+             if s["stop_reason"] == STOP_CALLED and not s["success"] and "stopped_at_category" in s.get("extra", {})]
+    if not wrong:
+        return []
+    pairs = Counter((s["category"], s["extra"]["stopped_at_category"]) for s in wrong)
+    out = ["## STOPs away from every target: what was taken for the goal", "",
+           "The scene object nearest the stopping agent's goal point (its floor footprint), by the goal's "
+           "category.", "", "| goal category | taken for it | STOPs | median m from it |", "|---|---|---|---|"]
+    for (goal, taken), n in sorted(pairs.items(), key=lambda kv: (-kv[1], kv[0])):
+        metres = [s["extra"]["stopped_at_m"] for s in wrong
+                  if s["category"] == goal and s["extra"]["stopped_at_category"] == taken]
+        out.append(f"| {goal} | {taken} | {n} | {statistics.median(metres):.2f} |")
     return out + [""]
 
 

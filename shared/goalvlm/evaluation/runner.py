@@ -186,6 +186,7 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
                 "goal_rejections": {k: sum(s.goal_rejections.get(k, 0) for s in states)
                                     for k in sorted({k for s in states for k in s.goal_rejections})},
                 **dataclasses.asdict(phases),
+                **_stopped_at(scene, states[stopper].goal_world if stopper is not None and not success else None),
             },
         ))
     if trace is not None:
@@ -223,6 +224,23 @@ class SearchPhases:
             self.first_goal_detection_step = step
         if self.confirmed_step is None and any(a.projector.confirmed is not None for a in team.agents):
             self.confirmed_step = step
+
+
+def _stopped_at(scene, goal_world: tuple[float, float] | None) -> dict[str, Any]:
+    """What a STOP away from every target took for the goal: the scene object whose footprint (bounding box
+    on the floor) is nearest the stopping agent's goal point, and how far that point is from it (simulator
+    ground truth, for the failure breakdown; empty when there is no such STOP)."""
+    if goal_world is None or not scene.instances:
+        return {}
+    x, y = goal_world
+    best, best_d = None, math.inf
+    for inst in scene.instances.values():
+        dx = max(inst.bbox_min[0] - x, 0.0, x - inst.bbox_max[0])
+        dy = max(inst.bbox_min[1] - y, 0.0, y - inst.bbox_max[1])
+        d = math.hypot(dx, dy)
+        if d < best_d:
+            best, best_d = inst, d
+    return {"stopped_at_category": best.category, "stopped_at_m": round(best_d, 3)}
 
 
 def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
