@@ -187,10 +187,13 @@ def test_a_stop_elsewhere_records_the_object_nearest_its_goal_point():
 
     class Scene:
         instances = {1: ObjectInstance(1, "door", 0, np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.1, 2.0])),
-                     2: ObjectInstance(2, "sofa", 0, np.array([3.0, 3.0, 0.0]), np.array([5.0, 4.0, 0.8]))}
+                     2: ObjectInstance(2, "sofa", 0, np.array([3.0, 3.0, 0.0]), np.array([5.0, 4.0, 0.8])),
+                     3: ObjectInstance(3, "cushion", 0, np.array([4.5, 3.2, 0.4]), np.array([4.9, 3.6, 0.9]))}
 
     assert _stopped_at(Scene(), (0.5, 0.5)) == {"stopped_at_category": "door", "stopped_at_m": 0.4}
     assert _stopped_at(Scene(), (4.0, 3.5)) == {"stopped_at_category": "sofa", "stopped_at_m": 0.0}  # inside it
+    # on the cushion lying on the sofa: the smaller footprint holding the point
+    assert _stopped_at(Scene(), (4.7, 3.4)) == {"stopped_at_category": "cushion", "stopped_at_m": 0.0}
     assert _stopped_at(Scene(), None) == {}
 
 

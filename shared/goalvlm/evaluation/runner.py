@@ -228,19 +228,19 @@ class SearchPhases:
 
 def _stopped_at(scene, goal_world: tuple[float, float] | None) -> dict[str, Any]:
     """What a STOP away from every target took for the goal: the scene object whose footprint (bounding box
-    on the floor) is nearest the stopping agent's goal point, and how far that point is from it (simulator
-    ground truth, for the failure breakdown; empty when there is no such STOP)."""
+    on the floor) is nearest the stopping agent's goal point -- of footprints holding it, the smallest (the
+    cushion, not the sofa it lies on) -- and how far that point is from it (simulator ground truth, for the
+    failure breakdown; empty when there is no such STOP)."""
     if goal_world is None or not scene.instances:
         return {}
     x, y = goal_world
-    best, best_d = None, math.inf
+    best, best_key = None, (math.inf, math.inf)
     for inst in scene.instances.values():
-        dx = max(inst.bbox_min[0] - x, 0.0, x - inst.bbox_max[0])
-        dy = max(inst.bbox_min[1] - y, 0.0, y - inst.bbox_max[1])
-        d = math.hypot(dx, dy)
-        if d < best_d:
-            best, best_d = inst, d
-    return {"stopped_at_category": best.category, "stopped_at_m": round(best_d, 3)}
+        (x0, y0), (x1, y1) = inst.bbox_min[:2], inst.bbox_max[:2]
+        key = (math.hypot(max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1)), (x1 - x0) * (y1 - y0))
+        if key < best_key:
+            best, best_key = inst, key
+    return {"stopped_at_category": best.category, "stopped_at_m": round(best_key[0], 3)}
 
 
 def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
