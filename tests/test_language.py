@@ -1,5 +1,5 @@
 import pytest
-from goalvlm.language import head_noun, is_description
+from goalvlm.language import broader_name, head_noun, is_description
 
 
 @pytest.mark.parametrize("goal, head", [
@@ -21,3 +21,10 @@ def test_bare_categories_are_not_descriptions():
     assert not is_description("Coffee  table")
     assert is_description("the green lawn mower next to the refrigerator in the garage")
     assert is_description("small mug")
+
+
+@pytest.mark.parametrize("name, broader", [
+    ("glass door", "door"), ("Bathroom  Sink", "sink"), ("the coffee table", "table"), ("sofa", None), ("", None),
+])
+def test_broader_name_is_the_last_word_of_a_compound(name, broader):
+    assert broader_name(name) == broader

@@ -256,6 +256,42 @@ def test_a_goal_detection_that_another_landmark_explains_better_is_dropped():
     assert agent.projector.confirmed is not None
 
 
+@pytest.mark.parametrize("goal_score, door_score, reject, confirmed", [
+    (0.75, 0.97, True, False),  # a plain door: a fair "glass door", a far better "door"
+    (0.90, 0.70, True, True),  # the glass door itself
+    (0.75, 0.97, False, True),  # the check switched off: the plain door passes
+    (0.88, 0.97, True, True),  # 0.97 x 0.9 < 0.88: not clearly more of a plain door
+])
+def test_a_compound_goal_is_refused_where_its_broader_name_fits_the_mask_clearly_better(
+        goal_score, door_score, reject, confirmed):
+    cfg = small_cfg()
+    cfg.goal.reject_broader_name = reject
+    cfg.policy.landmark_vocabulary = ["sofa"]
+    world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
+
+    class DoorDetector(GoalBoxDetector):
+        def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+            self.asked = list(prompts)
+            scores = {"glass door": goal_score, "door": door_score}
+            return [Detection(prompt=p, score=scores[p], box=(0, 0, 1, 1), mask=self.ids == self.goal_id)
+                    for p in prompts if p in scores]
+
+    det = DoorDetector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=det)
+    agent.start_subtask("glass door")
+    for _ in range(3):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+    assert ("door" in det.asked) == reject
+    assert (agent.projector.confirmed is not None) == confirmed
+    assert agent.state.goal_rejections == ({"a plain door": 3} if not confirmed else {})
+    # a one-word goal has no broader name
+    agent.start_subtask("sofa")
+    obs, det.ids = world.observe(0)
+    agent.perceive(obs)
+    assert det.asked == ["sofa"]
+
+
 def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
     """landmark_every_steps=3: the vocabulary on steps 1, 4, 7; a goal detection in between brings it back for
     that frame, so the goal is still checked against its competitors."""
@@ -273,7 +309,8 @@ def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
 
         def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
             self.asked.append(list(prompts))
-            scores = {"bathroom sink": 0.7 if self.goal_in_view else 0.0, "kitchen sink": 0.95, "sofa": 0.9}
+            scores = {"bathroom sink": 0.7 if self.goal_in_view else 0.0, "sink": 0.0, "kitchen sink": 0.95,
+                      "sofa": 0.9}
             return [Detection(prompt=p, score=scores[p], box=(0, 0, 1, 1), mask=self.ids == self.goal_id)
                     for p in prompts if scores[p] >= threshold]
 
@@ -285,12 +322,12 @@ def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
         if step in (1, 4, 7):
-            assert det.asked == [["bathroom sink", "kitchen sink", "sofa"]], step
+            assert det.asked == [["bathroom sink", "sink", "kitchen sink", "sofa"]], step
             assert agent._visible_labels == ["kitchen sink", "sofa"]
         elif step == 5:
-            assert det.asked == [["bathroom sink"], ["kitchen sink", "sofa"]]
+            assert det.asked == [["bathroom sink", "sink"], ["kitchen sink", "sofa"]]
         else:
-            assert det.asked == [["bathroom sink"]], step
+            assert det.asked == [["bathroom sink", "sink"]], step  # the goal's broader name goes with it
             assert agent._visible_labels == ["kitchen sink", "sofa"]  # the last step's labels stand
         det.asked.clear()
     # the one goal detection met its competitor on the same mask

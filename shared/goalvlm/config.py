@@ -107,6 +107,14 @@ class GoalConfig(_Section):
     # beats the goal's -- the kitchen sink seen when asked for a bathroom sink
     reject_competitors: bool = True
     competitor_ratio: float = Field(0.9, gt=0, le=1)
+    # a compound object name ("glass door"; a description's head noun too) is also prompted by its broader name,
+    # its last word ("door"); a goal detection is dropped where the broader name scores the same mask so much
+    # higher that its score x competitor_ratio beats the goal's: a plain door is a fair "glass door" to a
+    # text-prompted detector but a far better "door", while a glass door is the better "glass door". Against
+    # 736e495 (off): train 0-31 chains N=1 SR 0.732 -> 0.742, SPL 0.410 -> 0.415; N=2 0.799 -> 0.794, 0.375 ->
+    # 0.371 (few compound goals there); val 50-99 replays of the three N=1 "glass door" STOPs at a plain door:
+    # two now STOP at the glass door (val-0078, val-0062), one (val-0068) still at a door
+    reject_broader_name: bool = True
 
 
 class ValueMapConfig(_Section):

@@ -62,6 +62,13 @@ def head_noun(goal_text: str) -> str:
     return " ".join(words)
 
 
+def broader_name(object_name: str) -> str | None:
+    """The broader name of a compound object name: its last word, the kind of thing it is ("glass door" ->
+    "door", "bathroom sink" -> "sink"); None for a one-word name. English compounds put the kind last."""
+    words = _words(object_name)
+    return words[-1] if len(words) > 1 else None
+
+
 def named_colour_phrase(goal_text: str) -> str | None:
     """The colour a goal gives its object: the colour words (with a tone, "light blue") among the modifiers
     in front of the head noun; None when there are none. "the red cushion on the grey sofa" -> "red"."""

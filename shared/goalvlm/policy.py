@@ -35,7 +35,7 @@ from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, explored_window, extract_frontiers, keep_candidates
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
-from goalvlm.language import head_noun, is_description
+from goalvlm.language import broader_name, head_noun, is_description
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
@@ -174,6 +174,7 @@ class NavigationAgent:
         self._leads_taken = 0  # remembered instances walked to in this subtask (policy.memory_max_leads)
         self._leads_dropped: set[int] = set()  # entry ids rejected or found unreachable in this subtask
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
+        self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
         # where a description goal was detected without its head noun: usually the thing it is "on" or "next
         # to" (the coffee table of "the pink mug on the coffee table"); the agent walks up to look closely
@@ -232,6 +233,7 @@ class NavigationAgent:
         self.state.goal_rejections = {}
         verify = self.cfg.goal.verify_descriptions and is_description(goal_text)
         self._goal_head = head_noun(goal_text) if verify else None
+        self._goal_broader = broader_name(self._goal_head or goal_text) if self.cfg.goal.reject_broader_name else None
         self.projector.reset()
         self.value_map.reset()  # the value map is goal-specific: c_t scored this goal's plausibility
         self.controller.reset(clear_collisions=False)
@@ -378,7 +380,8 @@ class NavigationAgent:
         self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         if complete:  # else the last labels stand: the view has moved by one step
             self._visible_labels = sorted({d.prompt for d in detections
-                                           if d.prompt not in (self.state.goal_text, self._goal_head)})
+                                           if d.prompt not in (self.state.goal_text, self._goal_head,
+                                                               self._goal_broader)})
         confidence = self._step_confidence(best)
         self.value_map.fuse(confidence, rays, obstacle)
 
@@ -426,6 +429,8 @@ class NavigationAgent:
         """The goal detections of a description goal that name this very instance: its head noun is
         detected on the same mask and the description scores nearly as high (``GoalConfig``). Visibility
         (size, distance) scales both scores alike, so their ratio measures how well the attributes fit.
+        Any goal detection is also refused where another object's name (``_competes``) or the goal's broader
+        name ("door" for "glass door", ``GoalConfig.reject_broader_name``) scores the same mask clearly higher.
         Also returns the goal detections refused only because the head noun was not detected on them."""
         if not goal_dets:
             return goal_dets, []
@@ -434,6 +439,7 @@ class NavigationAgent:
         heads = [d for d in detections if head is not None and d.prompt == head]
         noun = head or self.state.goal_text
         rivals = [d for d in detections if g.reject_competitors and _competes(d.prompt, noun)]
+        broader = [d for d in detections if self._goal_broader is not None and d.prompt == self._goal_broader]
         kept, head_missed = [], []
         for det in goal_dets:
             reference = det.score
@@ -451,6 +457,10 @@ class NavigationAgent:
                             key=lambda r: r.score, default=None)
                 if rival is not None and rival.score * g.competitor_ratio > reference:
                     reason = f"looks more like {rival.prompt}"
+            if reason is None and broader:
+                plain, overlap = _best_overlap(det, broader, g.mask_overlap)
+                if overlap >= g.description_mask_iou and plain.score * g.competitor_ratio > reference:
+                    reason = f"a plain {plain.prompt}"
             if reason is None:
                 kept.append(det)
             else:
@@ -486,8 +496,7 @@ class NavigationAgent:
         if self.detector is None or (obs.rgb is None and obs.ground_truth is None):
             return [], True
         goal_prompts = [self.state.goal_text]
-        if self._goal_head is not None:
-            goal_prompts.append(self._goal_head)
+        goal_prompts += [p for p in (self._goal_head, self._goal_broader) if p is not None]
         landmarks = []
         if self.memory is not None or self.cfg.goal.reject_competitors:
             landmarks = [p for p in self.cfg.policy.landmark_vocabulary if p not in goal_prompts]
