@@ -1,5 +1,5 @@
 import pytest
-from goalvlm.language import broader_name, head_noun, is_description
+from goalvlm.language import broader_name, head_noun, is_description, named_landmarks
 
 
 @pytest.mark.parametrize("goal, head", [
@@ -28,3 +28,15 @@ def test_bare_categories_are_not_descriptions():
 ])
 def test_broader_name_is_the_last_word_of_a_compound(name, broader):
     assert broader_name(name) == broader
+
+
+@pytest.mark.parametrize("text, named", [
+    ("the white air conditioner above the desk in the bedroom", ["desk"]),
+    ("the brown tv stand next to the sofa and the bookshelf in the living room", ["bookshelf", "sofa"]),
+    ("the black tv on the tv stand in the living room", ["tv stand"]),  # not "tv" again
+    ("the navy bathroom sink next to the window in the bathroom", []),  # no window among the labels
+    ("tv stand", []),
+])
+def test_named_landmarks_are_the_labels_of_a_descriptions_relations(text, named):
+    labels = ["desk", "sofa", "bookshelf", "tv", "tv stand", "bathroom sink", "Air Conditioner"]
+    assert named_landmarks(text, labels) == named

@@ -922,3 +922,46 @@ def test_a_description_walks_first_to_the_remembered_instance_whose_colour_it_na
         assert yellow.colour is None  # nothing is kept that nothing uses
     agent.start_subtask("the yellow book on the shelf in the kitchen")
     assert agent._memory_goal is (yellow if colour_weight else red)
+
+
+@pytest.mark.parametrize("sofa_at, stops", [((0.45, 0.6), True), ((-2.5, -1.5), False), (None, False)])
+def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landmarks_is_near(sofa_at, stops):
+    """"next to the sofa": the refrigerator is STOPped at only where the team memory holds a sofa near it."""
+    from goalvlm.memory import ObjectMemory
+
+    description = "the large silver refrigerator next to the sofa in the kitchen"
+    cfg = small_cfg()
+    cfg.goal.check_relations = True
+    cfg.policy.start_scan_turns = 0
+    cfg.policy.landmark_vocabulary = ["refrigerator", "sofa"]
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    if sofa_at is not None:
+        memory.add("sofa", *sofa_at, 0.9)
+    world = BoxWorld(cfg, [(0.45, 0.5, math.pi / 2)])  # 0.8 m in front of the goal, facing it
+
+    class Detector(GoalBoxDetector):
+        def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+            mask = self.ids == self.goal_id
+            if mask.sum() < 15:
+                return []
+            return [Detection(prompt=p, score=0.9, box=(0, 0, 1, 1), mask=mask)
+                    for p in prompts if p in (description, "refrigerator")]
+
+    det = Detector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=det, memory=memory)
+    agent.start_subtask(description)
+    assert agent._goal_anchors == {"sofa"}
+    actions = []
+    for _ in range(40):
+        obs, det.ids = world.observe(0)
+        agent.perceive(obs)
+        actions.append(agent.act())
+        if actions[-1] == Action.STOP:
+            break
+        world.step(0, actions[-1])
+    assert (Action.STOP in actions) == stops
+    refusals = agent.state.goal_rejections.get("named landmark not near", 0)
+    assert refusals == (0 if stops else 1)  # refused once: the place is not confirmed again
+    # switched off, or for a bare category, nothing is checked
+    agent.start_subtask("refrigerator")
+    assert agent._goal_anchors == set()

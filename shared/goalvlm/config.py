@@ -115,6 +115,11 @@ class GoalConfig(_Section):
     # 0.371 (few compound goals there); val 50-99 replays of the three N=1 "glass door" STOPs at a plain door:
     # two now STOP at the glass door (val-0078, val-0062), one (val-0068) still at a door
     reject_broader_name: bool = True
+    # a description's relations name landmarks ("the white air conditioner above the desk"): standing at a
+    # confirmed description goal, the agent refuses it (and explores on) when the team memory holds none of
+    # the named landmarks of the vocabulary within relation_radius_m of it (needs the memory)
+    check_relations: bool = False
+    relation_radius_m: float = Field(2.5, gt=0)
 
 
 class ValueMapConfig(_Section):

@@ -69,6 +69,21 @@ def broader_name(object_name: str) -> str | None:
     return words[-1] if len(words) > 1 else None
 
 
+def named_landmarks(goal_text: str, labels: list[str]) -> list[str]:
+    """The ``labels`` a description names after its object, in its relations ("the white air conditioner
+    above the desk in the bedroom" -> ["desk"]); a label inside a longer one named there counts as that one
+    ("next to the tv stand": "tv stand", not "tv"). Empty for a bare category or a text without relations."""
+    text = " ".join(_words(goal_text))
+    found = _RELATION_RE.search(text)
+    if found is None:
+        return []
+    rest = f" {text[found.start():]} "
+    named = {" ".join(_words(label)) for label in labels}
+    named = {label for label in named if label and f" {label} " in rest}
+    return sorted(label for label in named
+                  if not any(label != other and f" {label} " in f" {other} " for other in named))
+
+
 def named_colour_phrase(goal_text: str) -> str | None:
     """The colour a goal gives its object: the colour words (with a tone, "light blue") among the modifiers
     in front of the head noun; None when there are none. "the red cushion on the grey sofa" -> "red"."""

@@ -35,7 +35,7 @@ from goalvlm.coordination import allocate, fuse_maps
 from goalvlm.frontiers import Frontier, explored_window, extract_frontiers, keep_candidates
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
-from goalvlm.language import broader_name, head_noun, is_description
+from goalvlm.language import broader_name, head_noun, is_description, named_landmarks
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import (
@@ -175,6 +175,7 @@ class NavigationAgent:
         self._leads_dropped: set[int] = set()  # entry ids rejected or found unreachable in this subtask
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
+        self._goal_anchors: set[str] = set()  # the landmarks a description's relations name, checked at the STOP
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
         # where a description goal was detected without its head noun: usually the thing it is "on" or "next
         # to" (the coffee table of "the pink mug on the coffee table"); the agent walks up to look closely
@@ -234,6 +235,10 @@ class NavigationAgent:
         verify = self.cfg.goal.verify_descriptions and is_description(goal_text)
         self._goal_head = head_noun(goal_text) if verify else None
         self._goal_broader = broader_name(self._goal_head or goal_text) if self.cfg.goal.reject_broader_name else None
+        self._goal_anchors = set()
+        if verify and self.cfg.goal.check_relations and self.memory is not None:
+            self._goal_anchors = set(named_landmarks(goal_text, self.cfg.policy.landmark_vocabulary))
+            self._goal_anchors -= {self._goal_head, self._goal_broader}
         self.projector.reset()
         self.value_map.reset()  # the value map is goal-specific: c_t scored this goal's plausibility
         self.controller.reset(clear_collisions=False)
@@ -888,6 +893,8 @@ class NavigationAgent:
             self.state.goal_source = "detector"
             self.state.goal_world = self.projector.confirmed.centroid_world
             if near <= self._stop_radius():
+                if self._anchors_missing():
+                    return self._refuse_confirmed_goal(obstacle, visited, rc)
                 self.state.why = f"confirmed goal {near:.2f} m away: STOP"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         else:
@@ -918,6 +925,8 @@ class NavigationAgent:
         blocked = status.collided or status.gave_up
         if source == "detector" and blocked and near <= self.cfg.planning.stuck_stop_radius_m:
             # blocked right next to the goal: closer is not possible from here, and this is inside success range
+            if self._anchors_missing():
+                return self._refuse_confirmed_goal(obstacle, visited, rc)
             self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         if source == "detector" and self.hold_approach:
@@ -959,6 +968,28 @@ class NavigationAgent:
             return self._explore(obstacle, visited, rc)
         self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
+
+    def _anchors_missing(self) -> bool:
+        """Standing at a confirmed description goal: does the team memory hold none of the landmarks its
+        relations name ("above the desk") near it (``GoalConfig.check_relations``)? Another air conditioner of
+        the same colour fits the words as well as the one asked for; only its surroundings tell them apart."""
+        if not self._goal_anchors:
+            return False
+        x, y = self.projector.confirmed.centroid_world
+        near = self.memory.labels_near(x, y, self.cfg.goal.relation_radius_m)
+        return self._goal_anchors.isdisjoint(near)
+
+    def _refuse_confirmed_goal(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
+        """Drop the confirmed goal for good (its place is refused for this subtask) and explore on."""
+        reason = "named landmark not near"
+        self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
+        self._refused_goals.append(self.projector.confirmed.centroid_world)
+        self.projector.reset()
+        self._approach_best, self._approach_stall = math.inf, 0
+        self.state.mode = Mode.EXPLORE
+        action = self._explore(obstacle, visited, rc)
+        self.state.why = f"none of {sorted(self._goal_anchors)} near the confirmed goal: refused; " + self.state.why
+        return action
 
     def _explores_while_held(self, source: str) -> bool:
         """Held back from a remembered instance a teammate is nearer (``single_memory_approacher``), the agent
