@@ -951,10 +951,11 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     agent = NavigationAgent(cfg, 0, detector=det, memory=memory)
     agent.start_subtask(description)
     assert agent._goal_anchors == {"sofa"}
-    actions = []
+    actions, confirmed = [], None
     for _ in range(40):
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
+        confirmed = agent.projector.confirmed or confirmed
         actions.append(agent.act())
         if actions[-1] == Action.STOP:
             break
@@ -962,6 +963,8 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     assert (Action.STOP in actions) == stops
     refusals = agent.state.goal_rejections.get("named landmark not near", 0)
     assert refusals == (0 if stops else 1)  # refused once: the place is not confirmed again
+    # and given up: a teammate that adopted the goal does not hand it back (Team._share_goal)
+    assert confirmed is not None and agent.gave_up_on(confirmed) == (not stops)
     # switched off, or for a bare category, nothing is checked
     agent.start_subtask("refrigerator")
     assert agent._goal_anchors == set()

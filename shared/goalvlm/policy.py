@@ -980,10 +980,12 @@ class NavigationAgent:
         return self._goal_anchors.isdisjoint(near)
 
     def _refuse_confirmed_goal(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
-        """Drop the confirmed goal for good (its place is refused for this subtask) and explore on."""
+        """Drop the confirmed goal for good -- its place is refused for this subtask, and given up, so a
+        teammate holding it does not hand it back (``Team._share_goal``) -- and explore on."""
         reason = "named landmark not near"
         self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
         self._refused_goals.append(self.projector.confirmed.centroid_world)
+        self._abandoned_goals.append(self.projector.confirmed.centroid_world)
         self.projector.reset()
         self._approach_best, self._approach_stall = math.inf, 0
         self.state.mode = Mode.EXPLORE
