@@ -963,6 +963,10 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     assert (Action.STOP in actions) == stops
     refusals = agent.state.goal_rejections.get("named landmark not near", 0)
     assert refusals == (0 if stops else 1)  # refused once: the place is not confirmed again
+    if not stops:  # after a full turn on the spot looking for the sofa
+        look = cfg.goal.relation_look_turns
+        first_turn = next(i for i, a in enumerate(actions) if a != Action.FORWARD)
+        assert all(a.is_turn for a in actions[first_turn:first_turn + look])
     # and given up: a teammate that adopted the goal does not hand it back (Team._share_goal)
     assert confirmed is not None and agent.gave_up_on(confirmed) == (not stops)
     # switched off, or for a bare category, nothing is checked

@@ -117,9 +117,11 @@ class GoalConfig(_Section):
     reject_broader_name: bool = True
     # a description's relations name landmarks ("the white air conditioner above the desk"): standing at a
     # confirmed description goal, the agent refuses it (and explores on) when the team memory holds none of
-    # the named landmarks of the vocabulary within relation_radius_m of it (needs the memory)
+    # the named landmarks of the vocabulary within relation_radius_m of it (needs the memory) after turning
+    # on the spot relation_look_turns times to look for them (12: a full turn)
     check_relations: bool = False
     relation_radius_m: float = Field(2.5, gt=0)
+    relation_look_turns: int = Field(12, ge=0)
 
 
 class ValueMapConfig(_Section):

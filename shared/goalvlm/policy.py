@@ -176,6 +176,7 @@ class NavigationAgent:
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
         self._goal_anchors: set[str] = set()  # the landmarks a description's relations name, checked at the STOP
+        self._anchor_look_steps = 0  # turns taken at the confirmed goal looking for them
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
         # where a description goal was detected without its head noun: usually the thing it is "on" or "next
         # to" (the coffee table of "the pink mug on the coffee table"); the agent walks up to look closely
@@ -236,6 +237,7 @@ class NavigationAgent:
         self._goal_head = head_noun(goal_text) if verify else None
         self._goal_broader = broader_name(self._goal_head or goal_text) if self.cfg.goal.reject_broader_name else None
         self._goal_anchors = set()
+        self._anchor_look_steps = 0
         if verify and self.cfg.goal.check_relations and self.memory is not None:
             self._goal_anchors = set(named_landmarks(goal_text, self.cfg.policy.landmark_vocabulary))
             self._goal_anchors -= {self._goal_head, self._goal_broader}
@@ -894,7 +896,7 @@ class NavigationAgent:
             self.state.goal_world = self.projector.confirmed.centroid_world
             if near <= self._stop_radius():
                 if self._anchors_missing():
-                    return self._refuse_confirmed_goal(obstacle, visited, rc)
+                    return self._look_for_anchors(obstacle, visited, rc)
                 self.state.why = f"confirmed goal {near:.2f} m away: STOP"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         else:
@@ -926,7 +928,7 @@ class NavigationAgent:
         if source == "detector" and blocked and near <= self.cfg.planning.stuck_stop_radius_m:
             # blocked right next to the goal: closer is not possible from here, and this is inside success range
             if self._anchors_missing():
-                return self._refuse_confirmed_goal(obstacle, visited, rc)
+                return self._look_for_anchors(obstacle, visited, rc)
             self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
         if source == "detector" and self.hold_approach:
@@ -979,6 +981,15 @@ class NavigationAgent:
         near = self.memory.labels_near(x, y, self.cfg.goal.relation_radius_m)
         return self._goal_anchors.isdisjoint(near)
 
+    def _look_for_anchors(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
+        """At a confirmed goal whose named landmarks the memory does not hold near it: turn on the spot (the
+        landmarks are prompted every step) up to ``GoalConfig.relation_look_turns`` times, then refuse it."""
+        if self._anchor_look_steps < self.cfg.goal.relation_look_turns:
+            self._anchor_look_steps += 1
+            self.state.why = f"at the confirmed goal: looking for {sorted(self._goal_anchors)}"
+            return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
+        return self._refuse_confirmed_goal(obstacle, visited, rc)
+
     def _refuse_confirmed_goal(self, obstacle: np.ndarray, visited: np.ndarray, rc: tuple[float, float]) -> Action:
         """Drop the confirmed goal for good -- its place is refused for this subtask, and given up, so a
         teammate holding it does not hand it back (``Team._share_goal``) -- and explore on."""
@@ -987,6 +998,7 @@ class NavigationAgent:
         self._refused_goals.append(self.projector.confirmed.centroid_world)
         self._abandoned_goals.append(self.projector.confirmed.centroid_world)
         self.projector.reset()
+        self._anchor_look_steps = 0
         self._approach_best, self._approach_stall = math.inf, 0
         self.state.mode = Mode.EXPLORE
         action = self._explore(obstacle, visited, rc)
