@@ -972,3 +972,37 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     # switched off, or for a bare category, nothing is checked
     agent.start_subtask("refrigerator")
     assert agent._goal_anchors == set()
+
+
+@pytest.mark.parametrize("persist", [True, False])
+def test_a_remembered_instance_rejected_for_a_description_is_offered_again_on_the_next_subtask(persist):
+    """Not *the* refrigerator the description names, but still a refrigerator: with
+    description_rejections_persist off the rejection lasts the subtask only; a bare category's lasts."""
+    from goalvlm.memory import ObjectMemory
+
+    cfg = small_cfg()
+    cfg.policy.start_scan_turns = 0
+    cfg.policy.memory_max_leads = 1
+    cfg.policy.description_rejections_persist = persist
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    fridge = memory.add("refrigerator", -1.0, 1.2, 0.9)  # no detector: the look there never confirms it
+    world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
+    agent = NavigationAgent(cfg, 0, memory=memory)
+
+    def walk_until_rejected(goal: str) -> None:
+        agent.start_subtask(goal)
+        assert agent._memory_goal is fridge
+        for _ in range(200):
+            agent.perceive(world.observe(0)[0])
+            world.step(0, agent.act())
+            if fridge.rejected:
+                return
+        raise AssertionError(f"never rejected ({agent.state.why})")
+
+    walk_until_rejected(DESCRIPTION)
+    agent.start_subtask("sofa")
+    assert fridge.rejected == persist
+    if not persist:
+        walk_until_rejected("refrigerator")  # a bare category's rejection: this is no refrigerator at all
+        agent.start_subtask("sofa")
+        assert fridge.rejected

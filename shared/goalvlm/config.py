@@ -267,6 +267,9 @@ class PolicyConfig(_Section):
     # docs/results.md). 3 against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398
     # (paired whole chains SPL +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
     memory_max_leads: int = Field(3, ge=1)
+    # a remembered instance looked at and not confirmed for a description goal ("the red mug on the desk") is
+    # rejected for the rest of the episode (True) or for that subtask only (False): it is still a mug
+    description_rejections_persist: bool = True
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up

@@ -237,6 +237,13 @@ class ObjectMemory:
             raise KeyError(f"no memory entry {entry_id}")
         self._entries[entry_id].rejected = True
 
+    def clear_rejection(self, entry: MemoryEntry | int) -> None:
+        """Offer an entry again: it was rejected for one goal only (not the instance a description named)."""
+        entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)
+        if entry_id not in self._entries:
+            raise KeyError(f"no memory entry {entry_id}")
+        self._entries[entry_id].rejected = False
+
     def labels_near(self, x: float, y: float, radius_m: float) -> list[str]:
         """Distinct labels of non-rejected entries within ``radius_m`` (e.g. landmarks near a frontier)."""
         found = {e.label for e in self._entries.values()

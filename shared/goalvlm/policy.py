@@ -173,6 +173,8 @@ class NavigationAgent:
         self.memory_candidates: list[MemoryEntry] = []  # this subtask's plausible remembered instances
         self._leads_taken = 0  # remembered instances walked to in this subtask (policy.memory_max_leads)
         self._leads_dropped: set[int] = set()  # entry ids rejected or found unreachable in this subtask
+        # entries this agent rejected for a description goal: not *that* instance, still one of its kind
+        self._rejected_for_description: list[int] = []
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
         self._goal_anchors: set[str] = set()  # the landmarks a description's relations name, checked at the STOP
@@ -252,6 +254,10 @@ class NavigationAgent:
         self._lead_look_steps = 0
         self._leads_taken = 0
         self._leads_dropped.clear()
+        if self.memory is not None:
+            for entry_id in self._rejected_for_description:
+                self.memory.clear_rejection(entry_id)
+        self._rejected_for_description.clear()
         self._inspect = None
         self._inspected = []
         self._blacklist = []
@@ -1047,6 +1053,8 @@ class NavigationAgent:
             if rejected:
                 self.memory.mark_rejected(self._memory_goal)
                 self.state.memory_rejections += 1
+                if self._goal_head is not None and not self.cfg.policy.description_rejections_persist:
+                    self._rejected_for_description.append(self._memory_goal.entry_id)
             self._leads_dropped.add(self._memory_goal.entry_id)
             self._memory_goal = None
             if self._leads_taken < self.cfg.policy.memory_max_leads:
