@@ -276,13 +276,18 @@ def test_a_compound_goal_is_refused_where_its_broader_name_fits_the_mask_clearly
             return [Detection(prompt=p, score=scores[p], box=(0, 0, 1, 1), mask=self.ids == self.goal_id)
                     for p in prompts if p in scores]
 
+    from goalvlm.memory import ObjectMemory
+
     det = DoorDetector(len(world_boxes()))
-    agent = NavigationAgent(cfg, 0, detector=det)
+    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
+    agent = NavigationAgent(cfg, 0, detector=det, memory=memory)
     agent.start_subtask("glass door")
     for _ in range(3):
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
     assert ("door" in det.asked) == reject
+    # asked to check the goal only: "door" is no label of the vocabulary, so it is not remembered
+    assert "door" not in {e.label for e in memory._entries.values()}
     assert (agent.projector.confirmed is not None) == confirmed
     assert agent.state.goal_rejections == ({"a plain door": 3} if not confirmed else {})
     # a one-word goal has no broader name

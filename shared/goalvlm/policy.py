@@ -177,6 +177,7 @@ class NavigationAgent:
         self._rejected_for_description: list[int] = []
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
+        self._check_only_prompts: set[str] = set()  # prompted only to check the goal: not remembered
         self._goal_anchors: set[str] = set()  # the landmarks a description's relations name, checked at the STOP
         self._anchor_look_steps = 0  # turns taken at the confirmed goal looking for them
         self._scan_left = 0  # turns left of the look-around at the start of the subtask
@@ -238,6 +239,7 @@ class NavigationAgent:
         verify = self.cfg.goal.verify_descriptions and is_description(goal_text)
         self._goal_head = head_noun(goal_text) if verify else None
         self._goal_broader = broader_name(self._goal_head or goal_text) if self.cfg.goal.reject_broader_name else None
+        self._check_only_prompts = {self._goal_broader} - {None, *self.cfg.policy.landmark_vocabulary}
         self._goal_anchors = set()
         self._anchor_look_steps = 0
         if verify and self.cfg.goal.check_relations and self.memory is not None:
@@ -388,13 +390,15 @@ class NavigationAgent:
         elif head_missed and self._memory_goal is None and self._inspect is None:
             self._choose_inspection(head_missed, obs, obstacle)
         unverified = {id(d) for d in detections if d.prompt == self.state.goal_text} - {id(d) for d in goal_dets}
-        named = _best_label_per_mask([d for d in detections if id(d) not in unverified],
+        # the broader name is asked to check the goal only: it names nothing in memory the vocabulary would not
+        named = _best_label_per_mask([d for d in detections if id(d) not in unverified
+                                      and d.prompt not in self._check_only_prompts],
                                      self.cfg.goal.description_mask_iou, self.cfg.goal.mask_overlap)
         self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         if complete:  # else the last labels stand: the view has moved by one step
             self._visible_labels = sorted({d.prompt for d in detections
-                                           if d.prompt not in (self.state.goal_text, self._goal_head,
-                                                               self._goal_broader)})
+                                           if d.prompt not in (self.state.goal_text, self._goal_head)
+                                           and d.prompt not in self._check_only_prompts})
         confidence = self._step_confidence(best)
         self.value_map.fuse(confidence, rays, obstacle)
 
