@@ -118,7 +118,10 @@ class GoalConfig(_Section):
     # a description's relations name landmarks ("the white air conditioner above the desk"): standing at a
     # confirmed description goal, the agent refuses it (and explores on) when the team memory holds none of
     # the named landmarks of the vocabulary within relation_radius_m of it (needs the memory) after turning
-    # on the spot relation_look_turns times to look for them (12: a full turn)
+    # on the spot relation_look_turns times to look for them (12: a full turn). On, train 0-31 N=1 (first 21
+    # episodes): 2 refusals, one right (a STOP elsewhere became a budget run), one wrong (the anchor's memory
+    # entry had been rejected as a lead before); SR 0.772 -> 0.763 on the first 19. Without the look-around it
+    # refused three true targets whose landmark was behind the agent
     check_relations: bool = False
     relation_radius_m: float = Field(2.5, gt=0)
     relation_look_turns: int = Field(12, ge=0)
@@ -269,6 +272,7 @@ class PolicyConfig(_Section):
     memory_max_leads: int = Field(3, ge=1)
     # a remembered instance looked at and not confirmed for a description goal ("the red mug on the desk") is
     # rejected for the rest of the episode (True) or for that subtask only (False): it is still a mug
+    # (False against True, train 0-31 N=1 chains: one episode differs, SR +0.000, SPL +0.003: too little to go by)
     description_rejections_persist: bool = True
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
