@@ -62,6 +62,10 @@ def test_rejected_entry_is_not_offered_again_even_when_seen_again(encoder):
     assert memory.query("toilet") == [elsewhere]
     with pytest.raises(KeyError):
         memory.mark_rejected(99)
+    memory.clear_rejection(entry)  # rejected for one goal only: offered again
+    assert memory.query("toilet") == [again, elsewhere] and not entry.rejected
+    with pytest.raises(KeyError):
+        memory.clear_rejection(99)
 
 
 def test_team_merge_and_round_trip(encoder):

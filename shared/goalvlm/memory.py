@@ -232,17 +232,17 @@ class ObjectMemory:
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:
         """The approach to this entry did not confirm the goal: never offer it again."""
-        entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)
-        if entry_id not in self._entries:
-            raise KeyError(f"no memory entry {entry_id}")
-        self._entries[entry_id].rejected = True
+        self._entry(entry).rejected = True
 
     def clear_rejection(self, entry: MemoryEntry | int) -> None:
         """Offer an entry again: it was rejected for one goal only (not the instance a description named)."""
+        self._entry(entry).rejected = False
+
+    def _entry(self, entry: MemoryEntry | int) -> MemoryEntry:
         entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)
         if entry_id not in self._entries:
             raise KeyError(f"no memory entry {entry_id}")
-        self._entries[entry_id].rejected = False
+        return self._entries[entry_id]
 
     def labels_near(self, x: float, y: float, radius_m: float) -> list[str]:
         """Distinct labels of non-rejected entries within ``radius_m`` (e.g. landmarks near a frontier)."""
