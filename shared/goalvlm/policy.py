@@ -469,15 +469,10 @@ class NavigationAgent:
                     reason = "attributes do not fit"
                 else:
                     reference = match.score
-            if reason is None:
-                rival = max((r for r in rivals if _overlap(det, r, g.mask_overlap) >= g.description_mask_iou),
-                            key=lambda r: r.score, default=None)
-                if rival is not None and rival.score * g.competitor_ratio > reference:
-                    reason = f"looks more like {rival.prompt}"
-            if reason is None and broader:
-                plain, overlap = _best_overlap(det, broader, g.mask_overlap)
-                if overlap >= g.description_mask_iou and plain.score * g.competitor_ratio > reference:
-                    reason = f"a plain {plain.prompt}"
+            if reason is None and (rival := self._clearly_better(det, rivals, reference)) is not None:
+                reason = f"looks more like {rival.prompt}"
+            if reason is None and (plain := self._clearly_better(det, broader, reference)) is not None:
+                reason = f"a plain {plain.prompt}"
             if reason is None:
                 kept.append(det)
             else:
@@ -485,6 +480,14 @@ class NavigationAgent:
                     head_missed.append(det)
                 self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
         return kept, head_missed
+
+    def _clearly_better(self, det: Detection, others: list[Detection], reference: float) -> Detection | None:
+        """The best-scoring of ``others`` on ``det``'s mask, if its score x ``competitor_ratio`` still beats
+        ``reference`` (the goal's score on it); else None."""
+        g = self.cfg.goal
+        best = max((o for o in others if _overlap(det, o, g.mask_overlap) >= g.description_mask_iou),
+                   key=lambda o: o.score, default=None)
+        return best if best is not None and best.score * g.competitor_ratio > reference else None
 
     def _choose_inspection(self, hints: list[Detection], obs: AgentObservation, obstacle: np.ndarray) -> None:
         """Walk up to the best description hint not looked at closely yet (``PolicyConfig.inspect_*``)."""
@@ -963,12 +966,11 @@ class NavigationAgent:
             # not getting any closer: a false detection or an unreachable spot; forget it and explore again
             self.state.why = "goal approach stalled: dropped, exploring"
             if source == "detector":
-                self._abandoned_goals.append(self.projector.confirmed.centroid_world)
                 refuse = self.cfg.policy.refuse_abandoned_within_m
-                if refuse is not None and near <= refuse:
-                    self._refused_goals.append(self.projector.confirmed.centroid_world)
-            self.projector.reset()
-            self._approach_best, self._approach_stall = math.inf, 0
+                self._give_up_confirmed_goal(refuse=refuse is not None and near <= refuse)
+            else:
+                self.projector.reset()
+                self._approach_best, self._approach_stall = math.inf, 0
             if source != "detector":
                 self._drop_lead(source, rejected=True)
             self.state.mode = Mode.EXPLORE
@@ -1005,15 +1007,22 @@ class NavigationAgent:
         teammate holding it does not hand it back (``Team._share_goal``) -- and explore on."""
         reason = "named landmark not near"
         self.state.goal_rejections[reason] = self.state.goal_rejections.get(reason, 0) + 1
-        self._refused_goals.append(self.projector.confirmed.centroid_world)
-        self._abandoned_goals.append(self.projector.confirmed.centroid_world)
-        self.projector.reset()
-        self._anchor_look_steps = 0
-        self._approach_best, self._approach_stall = math.inf, 0
+        self._give_up_confirmed_goal(refuse=True)
         self.state.mode = Mode.EXPLORE
         action = self._explore(obstacle, visited, rc)
         self.state.why = f"none of {sorted(self._goal_anchors)} near the confirmed goal: refused; " + self.state.why
         return action
+
+    def _give_up_confirmed_goal(self, refuse: bool) -> None:
+        """Forget the confirmed goal: given up (``gave_up_on``), and with ``refuse`` its place is not
+        confirmed again in this subtask (``_refused_here``)."""
+        centroid = self.projector.confirmed.centroid_world
+        self._abandoned_goals.append(centroid)
+        if refuse:
+            self._refused_goals.append(centroid)
+        self.projector.reset()
+        self._anchor_look_steps = 0
+        self._approach_best, self._approach_stall = math.inf, 0
 
     def _explores_while_held(self, source: str) -> bool:
         """Held back from a remembered instance a teammate is nearer (``single_memory_approacher``), the agent

@@ -9,7 +9,6 @@ import json
 import math
 import statistics
 import sys
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -237,14 +236,14 @@ def wrong_stop_lines(records: list[dict[str, Any]]) -> list[str]:
              if s["stop_reason"] == STOP_CALLED and not s["success"] and "stopped_at_category" in s.get("extra", {})]
     if not wrong:
         return []
-    pairs = Counter((s["category"], s["extra"]["stopped_at_category"]) for s in wrong)
+    metres: dict[tuple[str, str], list[float]] = {}
+    for s in wrong:
+        metres.setdefault((s["category"], s["extra"]["stopped_at_category"]), []).append(s["extra"]["stopped_at_m"])
     out = ["## STOPs away from every target: what was taken for the goal", "",
            "The scene object nearest the stopping agent's goal point (its floor footprint), by the goal's "
            "category.", "", "| goal category | taken for it | STOPs | median m from it |", "|---|---|---|---|"]
-    for (goal, taken), n in sorted(pairs.items(), key=lambda kv: (-kv[1], kv[0])):
-        metres = [s["extra"]["stopped_at_m"] for s in wrong
-                  if s["category"] == goal and s["extra"]["stopped_at_category"] == taken]
-        out.append(f"| {goal} | {taken} | {n} | {statistics.median(metres):.2f} |")
+    for (goal, taken), m in sorted(metres.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        out.append(f"| {goal} | {taken} | {len(m)} | {statistics.median(m):.2f} |")
     return out + [""]
 
 
