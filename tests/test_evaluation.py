@@ -89,6 +89,102 @@ def test_chains_cut_to_their_first_subtasks_are_another_configuration(tmp_path):
         run_options(build_parser().parse_args(args[:-1] + ["0"]))
 
 
+def test_a_run_records_its_environment_and_each_episode_its_fingerprint(run_dir):
+    from goalvlm.evaluation.environment import DECISIVE_PACKAGES, environment_id, run_environment
+
+    out, _ = run_dir
+    results = json.loads((out / "results.json").read_text())
+    env = results["environment"]
+    assert set(env["packages"]) == set(DECISIVE_PACKAGES) and env["packages"]["numpy"] == np.__version__
+    assert env["python"].count(".") == 2 and "model" in env["cpu"]
+    episodes = [json.loads(f.read_text()) for f in (out / "episodes").glob("*.json")]
+    assert {e["environment_id"] for e in episodes} == {environment_id(run_environment())}
+    assert results["environments"] == {environment_id(env): len(episodes)}
+    assert f"environment `{environment_id(env)}`: Python {env['python']}" in (out / "report.md").read_text()
+
+
+def test_the_fingerprint_follows_versions_and_cpu_not_the_core_count():
+    from goalvlm.evaluation.environment import environment_differences, environment_id, run_environment
+
+    env = run_environment()
+    assert environment_id(env) == environment_id({**env, "cpu_count": 64})
+    newer = {**env, "packages": {**env["packages"], "numpy": "99.0.0"}}
+    wider = {**env, "cpu": {**env["cpu"], "simd": [*env["cpu"]["simd"], "avx512f"]}}
+    assert len({environment_id(env), environment_id(newer), environment_id(wider)}) == 3
+    assert environment_differences(env, newer) == [f"numpy {np.__version__} -> 99.0.0"]
+    assert environment_differences(env, wider)[0].startswith("cpu ") and "avx512f" in environment_differences(
+        env, wider)[0]
+    assert environment_differences(env, {**env, "cpu_count": 64}) == []
+
+
+def test_setup_installs_every_decisive_package_at_its_pinned_version():
+    from importlib import metadata
+    from pathlib import Path
+
+    from goalvlm.evaluation.environment import DECISIVE_PACKAGES
+
+    root = Path(__file__).resolve().parents[1]
+    pins = dict(line.split("==", 1) for line in (root / "constraints.txt").read_text().splitlines()
+                if line and not line.startswith("#"))
+    pins = {name.lower().replace("_", "-"): version for name, version in pins.items()}
+    assert "-c constraints.txt" in (root / "Makefile").read_text()
+    for name in DECISIVE_PACKAGES:
+        assert name in pins, f"{name} is not pinned in constraints.txt"
+        assert metadata.version(name) == pins[name], f"{name} {metadata.version(name)} is not the pinned {pins[name]}"
+
+
+def test_the_cpu_is_read_from_the_first_processor_block(tmp_path):
+    from goalvlm.evaluation.environment import _cpu
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: AMD EPYC\ncpu family\t: 25\nmodel\t\t: 17\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 fma avx512f\n\nprocessor\t: 1\nmodel name\t: other\n")
+    assert _cpu(info) == {"model": "AMD EPYC", "family": "25", "model_number": "17",
+                          "simd": ["sse4_2", "avx", "avx2", "fma", "avx512f"]}
+    assert _cpu(tmp_path / "missing")["simd"] == []
+
+
+def test_compare_says_when_runs_come_from_different_environments(run_dir, tmp_path, capsys):
+    import shutil
+
+    from goalvlm.evaluation.report import compare_main, environment_notes
+
+    out, args = run_dir
+    assert environment_notes([out, out]) == []
+    other = tmp_path / "other"
+    shutil.copytree(out, other)
+    results = json.loads((other / "results.json").read_text())
+    results["environment"]["packages"]["scipy"] = "0.1"
+    (other / "results.json").write_text(json.dumps(results))
+    notes = environment_notes([out, other])
+    assert len(notes) == 1 and "ran in another environment" in notes[0] and "-> 0.1" in notes[0]
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    results = json.loads((old / "results.json").read_text())
+    del results["environment"], results["environments"]
+    (old / "results.json").write_text(json.dumps(results))
+    assert environment_notes([out, old]) == [f"Note: no environment recorded for {old} (run before the record "
+                                             "existed)."]
+    assert compare_main([str(out), str(other)]) == 0
+    assert "ran in another environment" in capsys.readouterr().out
+
+
+def test_a_folder_resumed_in_another_environment_is_a_mixed_run(tmp_path, capsys):
+    out = tmp_path / "mixed"
+    args = ["--split", "val", "--episodes", "1", "--agents", "1", "--workers", "1", "--out", str(out),
+            "--step-budget", "3", "--quiet", "--trajectory-pictures", "0"]
+    assert eval_main(args) == 0
+    episode = next((out / "episodes").glob("*.json"))
+    record = json.loads(episode.read_text())
+    record["environment_id"] = "elsewhere"
+    episode.write_text(json.dumps(record))
+    assert eval_main(args[:3] + ["2"] + args[4:]) == 0
+    assert "holds episodes run in another environment (elsewhere" in capsys.readouterr().err
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["environments"]) == 2 and results["environments"]["elsewhere"] == 1
+    assert "**Mixed run**" in (out / "report.md").read_text()
+
+
 def test_a_run_resumed_across_commits_names_every_revision_it_ran():
     assert run_revision([{"git_revision": "abc"}, {"git_revision": "abc"}]) == "abc"
     mixed = run_revision([{"git_revision": "abc"}, {"git_revision": "def"}, {"git_revision": "abc"}, {}])

@@ -16,6 +16,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from goalvlm.evaluation.environment import environment_id, run_environment, run_environment_ids
 from goalvlm.evaluation.store import RunStore
 
 
@@ -97,12 +98,13 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # OpenCV's own pool would put 2 threads per worker on each core
 
 
-def _run_one(job: tuple[int, dict[str, Any], str, bool, str]) -> dict[str, Any]:
-    index, options, out, draw, revision = job
+def _run_one(job: tuple[int, dict[str, Any], str, bool, str, str]) -> dict[str, Any]:
+    index, options, out, draw, revision, environment = job
     from goalvlm.evaluation.runner import run_episode_job
 
     record = run_episode_job(index, options, draw_trajectory=draw, out=out)
     record["git_revision"] = revision
+    record["environment_id"] = environment
     RunStore(out).write_episode(record["episode_id"], record)
     return record
 
@@ -126,7 +128,10 @@ def evaluate(args: argparse.Namespace) -> int:
     todo = [i for i in indices if not store.is_done(episode_id_for(options, i))]
     done_before = len(indices) - len(todo)
     revision = git_revision()  # read now: a commit made while the run goes is not what its workers run
-    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision) for i in todo]
+    environment = run_environment()  # workers are spawned from this interpreter: theirs is the same
+    env_id = environment_id(environment)
+    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision, env_id)
+            for i in todo]
 
     from rich.progress import (
         BarColumn,
@@ -138,6 +143,11 @@ def evaluate(args: argparse.Namespace) -> int:
     )
 
     records = [r for r in store.load_episodes() if r.get("index") in set(indices)]
+    earlier = set(run_environment_ids(records)) - {env_id}
+    if jobs and earlier:
+        print(f"goalvlm eval: {store.root} holds episodes run in another environment ({', '.join(sorted(earlier))}; "
+              f"this one is {env_id}): runs are deterministic within one environment only, so this run will be "
+              "a mix (results.json lists its environments)", file=sys.stderr)
     n_sub = sum(len(r["subtasks"]) for r in records)
     n_succ = sum(int(s["success"]) for r in records for s in r["subtasks"])
     t0 = time.time()
@@ -178,7 +188,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from goalvlm.evaluation.report import write_reports
 
     summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
-                            wall_s=time.time() - t0, indices=indices)
+                            wall_s=time.time() - t0, indices=indices, environment=environment)
     m = summary["metrics"]
     print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {m['DTG']:.2f} m  "
           f"({m['subtasks']} subtasks, {m['episodes']} episodes) -> {store.root / 'report.md'}")

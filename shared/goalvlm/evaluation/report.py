@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from goalvlm.evaluation.environment import cpu_text, environment_differences, run_environment_ids
 from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
 from goalvlm.metrics import BUDGET_EXHAUSTED, DTG_BANDS, STOP_CALLED, EpisodeResult, aggregate, bootstrap_ci
 
@@ -85,7 +86,10 @@ def write_reports(
     revision: str = "unknown",
     wall_s: float | None = None,
     indices: list[int] | None = None,
+    environment: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """``environment``: the invocation's (``run_environment()``); the episodes' own fingerprints are counted
+    beside it, so a folder resumed in another environment says that it is a mix."""
     records = store.load_episodes()
     if indices is not None:
         wanted = set(indices)
@@ -104,6 +108,8 @@ def write_reports(
         "options": options,
         "command_args": args or {},
         "git_revision": revision,
+        "environment": environment,
+        "environments": run_environment_ids(records),
         "episode_seeds": [{"episode_id": r["episode_id"], "index": r.get("index"), "seed": r.get("seed")}
                           for r in records],
         "metrics": metrics,
@@ -154,6 +160,7 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     o = summary["options"]
     out += [f"split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, detector `{o['detector']}`, "
             f"reasoner `{o['reasoner']}`, allocation `{o['allocation']}`, git `{summary['git_revision']}`", ""]
+    out += environment_lines(summary)
     out += ["## Main results", "", "| Method | N | SR | SR 95% CI | SPL | SPL 95% CI | DTG (m) | episodes perfect |",
             "|---|---|---|---|---|---|---|---|"]
     sr_lo, sr_hi = agg["SR_ci95"]
@@ -198,6 +205,21 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     out += ["", "## Definitions", ""]
     out += [f"- **{k}**: {v}" for k, v in agg["definitions"].items()]
     return "\n".join(out) + "\n"
+
+
+def environment_lines(summary: dict[str, Any]) -> list[str]:
+    """Where the run ran, and a warning when its episodes come from more than one environment."""
+    env = summary.get("environment")
+    if not env:
+        return []
+    packages = ", ".join(f"{k} {v}" for k, v in env["packages"].items() if v)
+    out = [f"environment `{', '.join(summary['environments'])}`: Python {env['python']}, {cpu_text(env['cpu'])}, "
+           f"{packages}", ""]
+    if len(summary["environments"]) > 1:
+        counts = ", ".join(f"`{k}` {n}" for k, n in summary["environments"].items())
+        out += [f"**Mixed run**: its episodes ran in {len(summary['environments'])} environments ({counts} "
+                "episodes); runs are deterministic within one environment only.", ""]
+    return out
 
 
 def search_phases_lines(records: list[dict[str, Any]]) -> list[str]:
@@ -347,6 +369,29 @@ def paired_table(base: Path, other: Path) -> str:
     return "\n".join(lines)
 
 
+def environment_notes(folders: list[Path]) -> list[str]:
+    """Warnings for ``compare``: runs (or a run's episodes) from different environments, and runs that did not
+    record theirs. Against the first run that has a record."""
+    runs = [(folder, json.loads((folder / "results.json").read_text())) for folder in folders]
+    unrecorded = [str(f) for f, s in runs if not s.get("environment")]
+    recorded = [(f, s) for f, s in runs if s.get("environment")]
+    out = []
+    for folder, s in recorded:
+        if len(s.get("environments", {})) > 1:
+            out.append(f"Note: {folder} is a mixed run (episodes from {len(s['environments'])} environments).")
+    if recorded:
+        base_folder, base = recorded[0]
+        for folder, s in recorded[1:]:
+            diff = environment_differences(base["environment"], s["environment"])
+            if diff:
+                out.append(f"Note: {folder} ran in another environment than {base_folder} ({'; '.join(diff)}): "
+                           "runs are deterministic within one environment only, so the gap holds the "
+                           "environment's share too.")
+    if unrecorded and len(runs) > 1:
+        out.append(f"Note: no environment recorded for {', '.join(unrecorded)} (run before the record existed).")
+    return out
+
+
 def compare_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="goalvlm eval compare", description="side-by-side table of eval runs")
     p.add_argument("runs", nargs="+", type=Path)
@@ -356,6 +401,10 @@ def compare_main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     try:
         print(compare_table(args.runs))
+        notes = environment_notes(args.runs)
+        if notes:
+            print()
+            print("\n".join(notes))
         if args.paired:
             for other in args.runs[1:]:
                 print()
