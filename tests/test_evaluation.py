@@ -308,3 +308,13 @@ def test_the_stops_elsewhere_table_names_what_was_taken_for_the_goal():
     rows = [line for line in lines if line.startswith("| ") and "---" not in line][1:]
     assert rows == ["| glass door | door | 2 | 0.40 |", "| bathroom sink | kitchen sink | 1 | 0.10 |"]
     assert wrong_stop_lines([{"subtasks": [wrong("sofa", "bed", 0.1) | {"extra": {}}]}]) == []
+
+
+def test_bench_json_names_the_environment_its_speeds_were_measured_in(capsys):
+    from goalvlm.bench import main as bench_main
+    from goalvlm.evaluation.environment import environment_id, run_environment
+
+    assert bench_main(["--json", "--only", "no-such-benchmark"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["environment"]["id"] == environment_id(run_environment())
+    assert out["environment"]["packages"]["numpy"] == np.__version__
