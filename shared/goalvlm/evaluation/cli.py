@@ -145,9 +145,10 @@ def evaluate(args: argparse.Namespace) -> int:
     records = [r for r in store.load_episodes() if r.get("index") in set(indices)]
     earlier = set(run_environment_ids(records)) - {env_id}
     if jobs and earlier:
-        print(f"goalvlm eval: {store.root} holds episodes run in another environment ({', '.join(sorted(earlier))}; "
-              f"this one is {env_id}): runs are deterministic within one environment only, so this run will be "
-              "a mix (results.json lists its environments)", file=sys.stderr)
+        what = ("episodes whose environment was not recorded" if earlier == {"unrecorded"} else
+                f"episodes run in another environment ({', '.join(sorted(earlier))}; this one is {env_id})")
+        print(f"goalvlm eval: {store.root} holds {what}: runs are deterministic within one environment only, so "
+              "this run may be a mix (results.json lists its environments)", file=sys.stderr)
     n_sub = sum(len(r["subtasks"]) for r in records)
     n_succ = sum(int(s["success"]) for r in records for s in r["subtasks"])
     t0 = time.time()
