@@ -221,3 +221,42 @@ def test_instance_ids_match_a_generated_house(intr):
             assert (p >= inst.bbox_min - 0.01).all() and (p <= inst.bbox_max + 0.01).all(), inst.category
             checked.add(iid)
     assert len(checked) >= 5
+
+
+def test_frames_and_the_navigable_area_do_not_hang_on_the_sign_embree_gives_its_normals(scene, intr, monkeypatch):
+    """Embree 2 returns the geometric normal ``Ng`` with the opposite sign to Embree 4; embreex ships both. The
+    simulator must read which side a ray met from the mesh, or one version's floor is another's ceiling."""
+    from embreex import mesh_construction, rtcore_scene
+    from goalvlm.sim import navigation
+    from goalvlm.sim.house import generate_house
+
+    house = generate_house(10_003)
+    nav = navigation.NavigationGrid(house)
+    rng = np.random.default_rng(1)
+    views = []  # (scene, pose): random house views, and the box room's mirror (a secondary ray per pixel)
+    for _ in range(4):
+        x, y = nav.random_navigable_point(rng, nav.largest_component())
+        views.append((house, (x, y, float(rng.uniform(-math.pi, math.pi)))))
+    views.append((scene, (0.0, float(scene.instances[4].center[1]), math.pi)))
+    frames = [Renderer(s, intr).render(p, H_CAM, elevation=math.radians(15)) for s, p in views]
+    assert (frames[-1].instance_ids == 4).sum() > 50
+
+    real_scene, real_mesh = rtcore_scene.EmbreeScene, mesh_construction.TriangleMesh
+
+    class FlippedNormals:
+        def __init__(self):
+            self.scene = real_scene()
+
+        def run(self, *args, **kwargs):
+            hits = self.scene.run(*args, **kwargs)
+            return {**hits, "Ng": -hits["Ng"]} if isinstance(hits, dict) else hits
+
+    monkeypatch.setattr(rtcore_scene, "EmbreeScene", FlippedNormals)
+    monkeypatch.setattr(mesh_construction, "TriangleMesh", lambda scene, triangles: real_mesh(scene.scene, triangles))
+    flipped_nav = navigation.NavigationGrid(house)
+    assert nav.navigable.sum() > 100
+    np.testing.assert_array_equal(flipped_nav.navigable, nav.navigable)
+    for (s, pose), frame in zip(views, frames, strict=True):
+        other = Renderer(s, intr).render(pose, H_CAM, elevation=math.radians(15))
+        np.testing.assert_array_equal(other.rgb, frame.rgb)
+        np.testing.assert_array_equal(other.depth, frame.depth)

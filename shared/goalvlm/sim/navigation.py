@@ -118,7 +118,10 @@ class NavigationGrid:
         mesh_construction.TriangleMesh(embree, np.ascontiguousarray(self._triangles, dtype=np.float32))
         hits = embree.run(origins, dirs, dists=np.full(len(origins), self.agent_height + 1.0, np.float32), output=1)
         hit_z = self.agent_height - hits["tfar"]
-        floor = (hits["primID"] >= 0) & (hits["Ng"][:, 2] > 0) & (hit_z <= self.max_climb)
+        # the side met from the mesh's own face normals: Embree 2 and Embree 4 return Ng with opposite signs
+        hit = hits["primID"] >= 0
+        up = np.asarray(mesh.face_normals)[np.where(hit, hits["primID"], 0), 2] > 0
+        floor = hit & up & (hit_z <= self.max_climb)
         return floor.reshape(n, samples, n, samples).all(axis=(1, 3))
 
     def _slice_mask(self, mesh, heights: Iterable[float]) -> np.ndarray:

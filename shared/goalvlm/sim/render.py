@@ -289,8 +289,9 @@ class Renderer:
         hits = self._embree.run(o2, d2, dists=np.full(len(sel), self.max_range_m, np.float32), output=1)
         prim2, hit2, t2 = self._hit_faces(hits)
         if rgb is not None:
-            # which side the ray met: Embree's Ng is unnormalised but its sign is all that matters
-            back2 = np.einsum("ij,ij->i", hits["Ng"], d2) > 0
+            # which side the ray met, from the mesh's face normals (Embree 2 and 4 disagree on Ng's sign);
+            # a miss gathers the zero normal: front
+            back2 = np.einsum("ij,ij->i", self._normals[prim2], d2) > 0
             rgb2 = self._shade(prim2, hit2, back2, o2 + d2 * t2[:, None])
             keep = np.where(is_mirror, MIRROR_TINT, GLASS_TINT).astype(np.float32)[:, None]
             rgb[sel] = keep * rgb[sel] + (1.0 - keep) * rgb2
