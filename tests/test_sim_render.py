@@ -260,3 +260,31 @@ def test_frames_and_the_navigable_area_do_not_hang_on_the_sign_embree_gives_its_
         other = Renderer(s, intr).render(pose, H_CAM, elevation=math.radians(15))
         np.testing.assert_array_equal(other.rgb, frame.rgb)
         np.testing.assert_array_equal(other.depth, frame.depth)
+
+
+def test_depth_is_rounded_to_the_configured_step_before_anything_reads_it(scene, intr):
+    exact = Renderer(scene, intr)
+    rounded = Renderer(scene, intr, depth_quantum_m=0.001)
+    pose = (0.0, float(scene.instances[4].center[1]), math.pi)  # facing the mirror: secondary rays too
+    a, b = exact.render(pose, H_CAM, math.radians(15)), rounded.render(pose, H_CAM, math.radians(15))
+    hit = a.depth > 0
+    np.testing.assert_array_equal(a.instance_ids, b.instance_ids)
+    primary = hit & (a.instance_ids != 4)
+    assert np.abs(a.depth - b.depth)[primary].max() <= 0.0005 + 1e-6
+    # a mirror pixel's second ray leaves from the rounded point: two half steps and the moved start
+    assert np.abs(a.depth - b.depth)[hit & ~primary].max() <= 0.002
+    steps = b.depth[primary] / 0.001
+    assert np.abs(steps - np.round(steps)).max() < 1e-2 and not np.array_equal(a.depth, b.depth)
+    with pytest.raises(ValueError, match="depth_quantum_m"):
+        Renderer(scene, intr, depth_quantum_m=-0.001)
+
+
+def test_the_world_renders_with_the_configured_depth_step():
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.sim.world import World
+
+    cfg = GoalVLMConfig()
+    cfg.sim.depth_quantum_m = 0.002
+    world = World(make_box_room_scene(), cfg, num_agents=1, seed=0)
+    assert world.renderer.depth_quantum_m == 0.002
+    assert World(make_box_room_scene(), GoalVLMConfig(), num_agents=1, seed=0).renderer.depth_quantum_m == 0.0

@@ -434,6 +434,10 @@ class SimConfig(_Section):
     num_agents: int = 2
     actuation_noise: bool = False
     seed: int = 0
+    # Rendered ray lengths rounded to this step (metres; 0: Embree's float32 as it comes). Embree builds and
+    # CPUs differ in a hit's last bits (Embree 2 against 4: a quarter of a frame's pixels, by < 3e-6 m),
+    # and a GOAT chain turns that into another run; a millimetre step, a Kinect's, hides most of it.
+    depth_quantum_m: float = Field(0.0, ge=0.0, le=0.05)
 
 
 class BusConfig(_Section):

@@ -144,7 +144,7 @@ class Renderer:
     """
 
     def __init__(self, scene, intr: CameraIntrinsics, max_range_m: float | None = None,
-                 texture_strength: float = 0.3):
+                 texture_strength: float = 0.3, depth_quantum_m: float = 0.0):
         mesh = scene.mesh
         faces = np.asarray(mesh.faces)
         n_faces = len(faces)
@@ -161,6 +161,9 @@ class Renderer:
         self.intr = intr
         self.max_range_m = float(max_range_m) if max_range_m else NO_HIT_RANGE_M
         self.texture_strength = float(texture_strength)
+        if not 0.0 <= depth_quantum_m <= 0.05:
+            raise ValueError(f"depth_quantum_m must be in [0, 0.05], got {depth_quantum_m}")
+        self.depth_quantum_m = float(depth_quantum_m)
         self._texture = _texture_table(self.texture_strength)
 
         self._embree = rtcore_scene.EmbreeScene()
@@ -259,7 +262,13 @@ class Renderer:
         """Face index per ray (``n_faces`` -- the miss entry -- where nothing was hit), hit mask, ``t``."""
         prim = hits["primID"]
         hit = prim >= 0
-        return np.where(hit, prim, len(self._face_instance) - 1), hit, hits["tfar"]
+        t = hits["tfar"]
+        if self.depth_quantum_m:
+            # before anything reads t (depth, the textured hit point, a mirror's second ray), so that every
+            # consumer sees the same rounded value
+            q = np.float32(self.depth_quantum_m)
+            t = np.where(hit, np.round(t / q) * q, t).astype(np.float32)
+        return np.where(hit, prim, len(self._face_instance) - 1), hit, t
 
     def _shade(self, prim: np.ndarray, hit: np.ndarray, back: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Float RGB ``(n, 3)`` of ray hits: pre-lit colour of the face side met (``back``), times the texture."""

@@ -170,7 +170,7 @@ class World:
         self.nav = navigation or NavigationGrid(scene, resolution=self.cfg.mapping.resolution_m,
                                                 agent_radius=self.agent_radius, agent_height=self.agent_height)
         self.intrinsics = CameraIntrinsics.from_config(self.cfg.camera)
-        self.renderer = renderer or Renderer(scene, self.intrinsics)
+        self.renderer = renderer or Renderer(scene, self.intrinsics, depth_quantum_m=self.cfg.sim.depth_quantum_m)
         self.intrinsics = self.renderer.intr
         self.camera_height = float(self.cfg.camera.height_m)
         self.elevation = math.radians(self.cfg.camera.elevation_deg)
