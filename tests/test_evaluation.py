@@ -90,7 +90,7 @@ def test_chains_cut_to_their_first_subtasks_are_another_configuration(tmp_path):
 
 
 def test_a_run_records_its_environment_and_each_episode_its_fingerprint(run_dir):
-    from goalvlm.evaluation.environment import DECISIVE_PACKAGES, environment_id, run_environment
+    from goalvlm.evaluation.environment import DECISIVE_PACKAGES, current_environment, environment_id
 
     out, _ = run_dir
     results = json.loads((out / "results.json").read_text())
@@ -98,15 +98,16 @@ def test_a_run_records_its_environment_and_each_episode_its_fingerprint(run_dir)
     assert set(env["packages"]) == set(DECISIVE_PACKAGES) and env["packages"]["numpy"] == np.__version__
     assert env["python"].count(".") == 2 and "model" in env["cpu"]
     episodes = [json.loads(f.read_text()) for f in (out / "episodes").glob("*.json")]
-    assert {e["environment_id"] for e in episodes} == {environment_id(run_environment())}
+    assert {e["environment_id"] for e in episodes} == {environment_id(current_environment())}
     assert results["environments"] == {environment_id(env): len(episodes)}
+    assert all(e["environment"] == env for e in episodes)  # the report takes it from the episodes
     assert f"environment `{environment_id(env)}`: Python {env['python']}" in (out / "report.md").read_text()
 
 
 def test_the_fingerprint_follows_versions_and_cpu_not_the_core_count():
-    from goalvlm.evaluation.environment import environment_differences, environment_id, run_environment
+    from goalvlm.evaluation.environment import current_environment, environment_differences, environment_id
 
-    env = run_environment()
+    env = current_environment()
     assert environment_id(env) == environment_id({**env, "cpu_count": 64})
     newer = {**env, "packages": {**env["packages"], "numpy": "99.0.0"}}
     wider = {**env, "cpu": {**env["cpu"], "simd": [*env["cpu"]["simd"], "avx512f"]}}
@@ -183,6 +184,14 @@ def test_a_folder_resumed_in_another_environment_is_a_mixed_run(tmp_path, capsys
     results = json.loads((out / "results.json").read_text())
     assert len(results["environments"]) == 2 and results["environments"]["elsewhere"] == 1
     assert "**Mixed run**" in (out / "report.md").read_text()
+    # a finished folder re-reported in another environment keeps the one its episodes ran in
+    for f in (out / "episodes").glob("*.json"):
+        r = json.loads(f.read_text())
+        r["environment"], r["environment_id"] = {**r["environment"], "python": "3.0.0"}, "old"
+        f.write_text(json.dumps(r))
+    assert eval_main(args[:3] + ["2"] + args[4:]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["environment"]["python"] == "3.0.0" and results["environments"] == {"old": 2}
 
 
 def test_a_run_resumed_across_commits_names_every_revision_it_ran():
@@ -312,9 +321,9 @@ def test_the_stops_elsewhere_table_names_what_was_taken_for_the_goal():
 
 def test_bench_json_names_the_environment_its_speeds_were_measured_in(capsys):
     from goalvlm.bench import main as bench_main
-    from goalvlm.evaluation.environment import environment_id, run_environment
+    from goalvlm.evaluation.environment import current_environment, environment_id
 
     assert bench_main(["--json", "--only", "no-such-benchmark"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["environment"]["id"] == environment_id(run_environment())
+    assert out["environment"]["id"] == environment_id(current_environment())
     assert out["environment"]["packages"]["numpy"] == np.__version__

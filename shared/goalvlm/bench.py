@@ -53,9 +53,9 @@ def main(argv: list[str] | None = None) -> int:
                     traceback.print_exc()
     if errors:
         results["errors"] = errors
-    from goalvlm.evaluation.environment import cpu_text, environment_id, run_environment
+    from goalvlm.evaluation.environment import cpu_text, current_environment, environment_id
 
-    env = run_environment()  # speeds compare only on the same CPU; the versions say which kernels ran
+    env = current_environment()  # speeds compare only on the same CPU; the versions say which kernels ran
     results["environment"] = {"id": environment_id(env), "cpu": cpu_text(env["cpu"]), "cpu_count": env["cpu_count"],
                               "packages": env["packages"]}
     print(json.dumps(results, indent=None if args.json else 2, sort_keys=True))

@@ -16,7 +16,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from goalvlm.evaluation.environment import environment_id, run_environment, run_environment_ids
+from goalvlm.evaluation.environment import current_environment, environment_id, run_environment_ids
 from goalvlm.evaluation.store import RunStore
 
 
@@ -98,13 +98,14 @@ def _worker_init() -> None:
     cv2.setNumThreads(1)  # OpenCV's own pool would put 2 threads per worker on each core
 
 
-def _run_one(job: tuple[int, dict[str, Any], str, bool, str, str]) -> dict[str, Any]:
+def _run_one(job: tuple[int, dict[str, Any], str, bool, str, dict[str, Any]]) -> dict[str, Any]:
     index, options, out, draw, revision, environment = job
     from goalvlm.evaluation.runner import run_episode_job
 
     record = run_episode_job(index, options, draw_trajectory=draw, out=out)
     record["git_revision"] = revision
-    record["environment_id"] = environment
+    record["environment"] = environment
+    record["environment_id"] = environment_id(environment)
     RunStore(out).write_episode(record["episode_id"], record)
     return record
 
@@ -128,9 +129,9 @@ def evaluate(args: argparse.Namespace) -> int:
     todo = [i for i in indices if not store.is_done(episode_id_for(options, i))]
     done_before = len(indices) - len(todo)
     revision = git_revision()  # read now: a commit made while the run goes is not what its workers run
-    environment = run_environment()  # workers are spawned from this interpreter: theirs is the same
+    environment = current_environment()  # workers are spawned from this interpreter: theirs is the same
     env_id = environment_id(environment)
-    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision, env_id)
+    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision, environment)
             for i in todo]
 
     from rich.progress import (
@@ -189,7 +190,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from goalvlm.evaluation.report import write_reports
 
     summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
-                            wall_s=time.time() - t0, indices=indices, environment=environment)
+                            wall_s=time.time() - t0, indices=indices)
     m = summary["metrics"]
     print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {m['DTG']:.2f} m  "
           f"({m['subtasks']} subtasks, {m['episodes']} episodes) -> {store.root / 'report.md'}")

@@ -57,7 +57,7 @@ def _cpu(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, Any]:
     }
 
 
-def run_environment() -> dict[str, Any]:
+def current_environment() -> dict[str, Any]:
     """The environment of this process: Python, platform, CPU and the decisive packages' versions."""
     return {
         "python": platform.python_version(),
@@ -78,6 +78,16 @@ def environment_id(environment: dict[str, Any]) -> str:
 def run_environment_ids(records: list[dict[str, Any]]) -> dict[str, int]:
     """Episodes per environment fingerprint (``"unrecorded"`` for episodes of runs made before the record)."""
     return dict(Counter(r.get("environment_id", "unrecorded") for r in records).most_common())
+
+
+def run_environment(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The environment most of a run's episodes ran in, from their own records (not the environment of the
+    invocation that writes the report: re-reporting a finished folder elsewhere must not relabel it)."""
+    for env_id in run_environment_ids(records):
+        for r in records:
+            if r.get("environment_id") == env_id and r.get("environment"):
+                return r["environment"]
+    return None
 
 
 def cpu_text(cpu: dict[str, Any]) -> str:

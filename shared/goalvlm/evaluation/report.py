@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from goalvlm.evaluation.environment import cpu_text, environment_differences, run_environment_ids
+from goalvlm.evaluation.environment import cpu_text, environment_differences, run_environment, run_environment_ids
 from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
 from goalvlm.metrics import BUDGET_EXHAUSTED, DTG_BANDS, STOP_CALLED, EpisodeResult, aggregate, bootstrap_ci
 
@@ -86,10 +86,7 @@ def write_reports(
     revision: str = "unknown",
     wall_s: float | None = None,
     indices: list[int] | None = None,
-    environment: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """``environment``: the invocation's (``run_environment()``); the episodes' own fingerprints are counted
-    beside it, so a folder resumed in another environment says that it is a mix."""
     records = store.load_episodes()
     if indices is not None:
         wanted = set(indices)
@@ -108,7 +105,7 @@ def write_reports(
         "options": options,
         "command_args": args or {},
         "git_revision": revision,
-        "environment": environment,
+        "environment": run_environment(records),
         "environments": run_environment_ids(records),
         "episode_seeds": [{"episode_id": r["episode_id"], "index": r.get("index"), "seed": r.get("seed")}
                           for r in records],
