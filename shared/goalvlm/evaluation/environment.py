@@ -1,9 +1,11 @@
 """What a run's numbers depend on besides the code and the options: the library versions and the CPU.
 
 A GOAT chain is chaotic (each subtask starts where the last one left the team), so a last-bit difference in
-a library's floating point becomes a different run. An eval run therefore records the environment it ran in,
-each episode carries its fingerprint, and ``goalvlm eval compare`` says when it is asked to compare runs made
-in different environments: their gap then holds the environment's share too.
+a library's floating point becomes a different run. Every episode of an eval run therefore carries the
+environment it ran in and its fingerprint, the run's report names the environment (and says when a resumed
+folder mixes several), and ``goalvlm eval compare`` says when it is asked to compare runs made in different
+environments: their gap then holds the environment's share too. What was measured to matter: the renderer's
+Embree build; numpy, scipy, OpenCV, torch and the text encoder's stack did not (docs/results.md, session 23).
 """
 
 from __future__ import annotations
