@@ -971,7 +971,6 @@ class NavigationAgent:
             else:
                 self.projector.reset()
                 self._approach_best, self._approach_stall = math.inf, 0
-            if source != "detector":
                 self._drop_lead(source, rejected=True)
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
