@@ -35,7 +35,7 @@ def pair():
 
 # ------------------------------------------------------------------------------------------- keys
 
-def test_keys_follow_the_design_key_space():
+def test_keys_follow_the_documented_key_space():
     assert bus.key_obs("m", 3) == "goalvlm/m/agent/3/obs"
     assert bus.key_cmd("m", 3) == "goalvlm/m/agent/3/cmd"
     assert bus.key_cmd_result("m", 3) == "goalvlm/m/agent/3/cmd_result"

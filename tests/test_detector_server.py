@@ -22,6 +22,7 @@ from goalvlm.codec import b64encode_image, encode_image
 from goalvlm.config import GoalVLMConfig
 from goalvlm.perception import BackendUnavailable
 from goalvlm.sim.detector import SimDetector
+from pydantic import ValidationError
 
 LIMIT_MB = 1.0
 
@@ -213,8 +214,12 @@ def test_a_backend_that_fails_to_load_answers_503(tmp_path):
 
 
 def test_unknown_backend_is_refused_at_startup():
+    with pytest.raises(ValidationError, match=r"detector\.backend\n  Input should be 'sim', 'sam3' or 'http'"):
+        GoalVLMConfig.load(detector={"backend": "yolo"})  # the config refuses the name
+    cfg = GoalVLMConfig()
+    cfg.detector.backend = "yolo"  # type: ignore[assignment]  # assignment is not validated: the app still checks
     with pytest.raises(UnknownBackend, match="unknown detector backend 'yolo'"):
-        detector_app_factory()(GoalVLMConfig.load(detector={"backend": "yolo"}))
+        detector_app_factory()(cfg)
     with pytest.raises(UnknownBackend, match="call itself"):
         detector_app_factory()(GoalVLMConfig.load(detector={"backend": "http"}))
 
@@ -230,7 +235,8 @@ def test_goalvlm_serve_rejects_an_unknown_backend(tmp_path):
     env = {**os.environ, "GOALVLM_DETECTOR__BACKEND": "yolo"}
     proc = subprocess.run(_serve_cmd("--port", str(free_port())), env=env, capture_output=True, text=True,
                           timeout=60)
-    assert proc.returncode == 2 and "unknown detector backend 'yolo'" in proc.stderr
+    assert proc.returncode == 2 and "bad config" in proc.stderr and "detector.backend" in proc.stderr, proc.stderr
+    assert "input_value='yolo'" in proc.stderr
 
 
 def test_goalvlm_serve_runs_from_config_and_environment_and_stops_cleanly(tmp_path):

@@ -14,7 +14,7 @@ from goalvlm.frontiers import (
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE
 from goalvlm.perception import ReasonRequest, ReasonResult
 from goalvlm.planning import geodesic_distance, traversable_map
-from goalvlm.policy import NavigationAgent, Proposal
+from goalvlm.policy import NavigationAgent
 
 CFG = FrontierConfig()  # K = 4, min size 10, pockets up to 20 cells filled
 
@@ -292,56 +292,13 @@ class FavourOneFrontier:
         return ReasonResult("", "unknown", {}, 0.5, {i: v / total for i, v in raw.items()}, self.name)
 
 
-def window_proposal(slack: float | None) -> tuple[NavigationAgent, Proposal]:
+def test_a_mild_reasoner_preference_for_a_far_frontier_does_not_pay_for_the_walk():
     nav, fused = blocks_agent("goalvlm")
-    nav.cfg.policy.detour_slack_m = slack
     nav.reasoner = FavourOneFrontier(2.0)
     nav.state.goal_text = "refrigerator"
-    return nav, nav.propose(fused)
-
-
-def test_a_detour_budget_lets_only_frontiers_near_the_nearest_compete_and_the_semantics_choose_among_them():
-    _, priced = window_proposal(None)
+    priced = nav.propose(fused)
     assert all(f.size == 120 for f in priced.frontiers)  # the K by priority: the small near one is not offered
-    distances = sorted(f.distance_m for f in priced.frontiers)
+    nearest = min(f.distance_m for f in priced.frontiers)
+    assert priced.frontiers[int(np.argmax(priced.utilities))].distance_m == nearest
+    assert nav.reasoner.favoured != priced.frontiers[int(np.argmax(priced.utilities))].frontier_id
 
-    _, yamauchi = window_proposal(0.0)
-    assert [f.size for f in yamauchi.frontiers] == [24]
-
-    # a budget that reaches the two nearest big ones: they and the small near one compete, semantics choose
-    nav, windowed = window_proposal(distances[1] - 0.47 + 0.05)
-    offered = windowed.frontiers
-    nearest_m = min(f.distance_m for f in offered)
-    assert any(f.size == 24 for f in offered) and 2 <= len(offered) <= nav.cfg.frontiers.max_candidates
-    assert all(f.distance_m <= nearest_m + nav.cfg.policy.detour_slack_m for f in offered)
-    chosen = offered[int(np.argmax(windowed.utilities))]
-    assert chosen.frontier_id == nav.reasoner.favoured and chosen.size == 120  # no distance price inside
-
-    # without a budget the same mild preference does not pay for the walk
-    assert priced.frontiers[int(np.argmax(priced.utilities))].distance_m == distances[0]
-
-
-def tour_proposal(semantic_weight: float, ratio: float, value_map_weight: float = 0.35, paths: str = "bound"
-                  ) -> tuple[NavigationAgent, Proposal]:
-    nav, fused = blocks_agent("goalvlm")
-    nav.cfg.policy.tour_paths = paths
-    nav.cfg.policy.vlm_weight_complement = value_map_weight
-    nav.cfg.policy.tour_frontiers = 6
-    nav.cfg.policy.tour_semantic_weight = semantic_weight
-    nav.reasoner = FavourOneFrontier(ratio)
-    nav.state.goal_text = "refrigerator"
-    return nav, nav.propose(fused)
-
-
-@pytest.mark.parametrize("paths", ["bound", "geodesic"])
-def test_a_tour_clears_the_small_near_frontier_first_unless_the_reasoner_is_sure_of_a_far_one(paths):
-    nav, swept = tour_proposal(0.0, 2.0, paths=paths)
-    assert (nav._last_traversable is not None) == (paths == "geodesic")  # only a marched tour keeps the map
-    assert len(swept.frontiers) == 6 and any(f.size == 24 for f in swept.frontiers)  # K by priority + nearest
-    assert [f.size for f in swept.frontiers[:4]] == [120] * 4
-    assert swept.utilities.max() == pytest.approx(1.0) and np.all(swept.utilities > 0)
-    assert swept.frontiers[int(np.argmax(swept.utilities))].size == 24
-
-    nav, sure = tour_proposal(1.0, 200.0, value_map_weight=0.0, paths=paths)  # the weights are the reasoner's alone
-    chosen = sure.frontiers[int(np.argmax(sure.utilities))]
-    assert chosen.frontier_id == nav.reasoner.favoured and chosen.size == 120

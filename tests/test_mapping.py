@@ -264,7 +264,7 @@ def test_agent_near_or_outside_the_map_edge(cfg, intr):
     assert smap.update(depth, (half + 20.0, 0.0, 0.0), intr) == (0, 0, 0, 0)
 
 
-def test_interim_demo_writes_maps_and_confirms_the_goal(tmp_path):
+def test_synthetic_demo_writes_maps_and_confirms_the_goal(tmp_path):
     from goalvlm.synthetic_demo import main
 
     assert main(["--out", str(tmp_path)]) == 0

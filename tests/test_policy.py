@@ -10,8 +10,9 @@ from goalvlm.actions import Action
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import CameraIntrinsics
 from goalvlm.perception import BackendUnavailable, Detection
-from goalvlm.policy import AgentObservation, Mode, NavigationAgent, Team
+from goalvlm.policy import AgentObservation, Mode, NavigationAgent
 from goalvlm.synthetic import Box, render_depth, room_boxes
+from goalvlm.team import AgentOrders, Team, decide
 
 GOAL = Box(0.15, 1.3, 0.75, 1.9, 0.0, 1.6)  # the "refrigerator", behind the dividing wall
 
@@ -397,7 +398,7 @@ def test_a_description_seen_without_its_head_noun_is_walked_up_to_once_then_left
 
 
 def test_once_the_goal_is_confirmed_only_the_nearest_agent_walks_to_it():
-    from goalvlm.policy import approacher, goal_distance_cells
+    from goalvlm.team import approacher, goal_distance_cells
 
     assert approacher({0: 5.0, 1: 3.0, 2: 3.0}) == 1  # nearest, lowest id on ties
     assert approacher({0: math.inf}) is None and approacher({}) is None
@@ -475,19 +476,23 @@ def test_an_agent_that_could_not_reach_the_shared_goal_hands_it_to_the_teammate_
     r, c = frame.world_to_cell(gx, gy)
     goal = ConfirmedGoal(centroid_world=(gx, gy), centroid_cell=(int(r), int(c)),
                          cells=(np.array([int(r)]), np.array([int(c)])), score=0.9, n_detections=2)
-    far.projector.adopt(goal)
+    far.follow(AgentOrders(adopt=goal))
 
-    team._share_goal()
-    team._choose_approacher()
-    assert near.projector.confirmed is not None and far.hold_approach and not near.hold_approach
+    def decide_and_follow():
+        decision = decide([a.claims() for a in team.agents], frame, cfg.coordination,
+                          cfg.goal.same_place_radius_m, {})
+        for a in team.agents:
+            a.follow(decision.for_agent(a.agent_id))
+
+    decide_and_follow()
+    assert near.confirmed_goal is not None and far.orders.hold_approach and not near.orders.hold_approach
 
     near._abandoned_goals.append((gx + 0.3, gy))  # it got no closer to it (the same place): dropped
     near.projector.reset()
     assert near.gave_up_on(goal)
-    team._share_goal()
-    team._choose_approacher()
-    assert near.projector.confirmed is None  # not adopted again
-    assert not far.hold_approach  # the agent holding it walks there now
+    decide_and_follow()
+    assert near.confirmed_goal is None  # not adopted again
+    assert not far.orders.hold_approach  # the agent holding it walks there now
     team.start_subtask("refrigerator")
     assert not near.gave_up_on(goal)  # a new subtask forgets it
 
@@ -614,14 +619,14 @@ def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
     for agent in agents:
         agent.start_subtask("refrigerator")
         agent._scan_left = 0
-    assert all(agent._memory_goal is entry for agent in agents)
+    assert all(agent.lead is entry for agent in agents)
     agents[0].perceive(world.observe(0)[0])
     agents[0].act()
-    assert agents[0]._memory_goal is entry and agents[0].state.mode == Mode.APPROACH
+    assert agents[0].lead is entry and agents[0].state.mode == Mode.APPROACH
     memory.mark_rejected(entry)  # what agent 1 does after looking around there without finding the goal
     agents[0].perceive(world.observe(0)[0])
     agents[0].act()
-    assert agents[0]._memory_goal is None and agents[0].state.mode == Mode.EXPLORE
+    assert agents[0].lead is None and agents[0].state.mode == Mode.EXPLORE
     assert agents[0].state.memory_rejections == 0  # its teammate's rejection, not counted twice
 
 
@@ -635,91 +640,28 @@ def test_only_the_agent_nearest_a_remembered_instance_walks_to_it(single):
     memory = ObjectMemory(ExactWords(), match_threshold=0.99)
     entry = memory.add("refrigerator", 1.5, 1.5, 0.9)  # nothing there: the lead agent will reject it
     world = BoxWorld(cfg, [(0.5, 1.2, 0.0), (-2.0, -1.0, 0.0)])  # agent 0 is nearer the entry
-    team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(2)])
+    team = Team([NavigationAgent(cfg, i, memory=memory.replica()) for i in range(2)], memory=memory)
     team.start_subtask("refrigerator")
-    far_forward_while_lead = 0
+    far_forward_while_lead = held_steps = steps = 0
     for _ in range(120):
         actions = team.step([world.observe(i)[0] for i in range(2)])
         if not entry.rejected:
             far_forward_while_lead += actions[1] == Action.FORWARD
+            held_steps += team.agents[1].orders.hold_memory
+            steps += 1
         else:
             break
         for i, a in enumerate(actions):
             world.step(i, a)
-    assert entry.rejected  # agent 0 walked up, looked around and found nothing
+    assert entry.rejected  # agent 0 walked up, looked around and found nothing (the team memory knows)
     assert team.agents[0].state.memory_rejections == 1
     if single:
-        assert far_forward_while_lead == 0  # agent 1 looked around on the spot meanwhile
-        assert team.agents[1].hold_memory
-        team.step([world.observe(i)[0] for i in range(2)])
-        assert team.agents[1]._memory_goal is None and not team.agents[1].hold_memory  # freed: explores
+        assert far_forward_while_lead == 0 and held_steps == steps  # agent 1 looked around on the spot
+        # the team memory's rejection frees it in the step the team learns of it: it explores
+        assert team.agents[1].lead is None and not team.agents[1].orders.hold_memory
         assert team.agents[1].state.mode == Mode.EXPLORE
     else:
         assert far_forward_while_lead > 0  # both walked towards the same place
-
-
-def test_an_agent_held_back_from_a_remembered_instance_can_explore_in_step_with_the_walking_teammate():
-    from goalvlm.memory import ObjectMemory
-
-    cfg = small_cfg()
-    cfg.coordination.held_explore_in_step = True
-    cfg.policy.start_scan_turns = 0
-    memory = ObjectMemory(ExactWords(), match_threshold=0.99)
-    entry = memory.add("refrigerator", 2.5, 1.5, 0.9)  # nothing there: the lead agent will reject it
-    world = BoxWorld(cfg, [(-0.8, 1.2, 0.0), (-2.0, -1.0, 0.0)])  # agent 0 is nearer the entry
-    team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(2)])
-    team.start_subtask("refrigerator")
-    held_forwards = held_steps = 0
-    start = world.poses[1]
-    for _ in range(150):
-        actions = team.step([world.observe(i)[0] for i in range(2)])
-        if entry.rejected:
-            break
-        if team.agents[1].hold_memory:
-            held_steps += 1
-            assert team.agents[1].state.mode == Mode.EXPLORE and "in step" in team.agents[1].state.why \
-                or "walking teammate" in team.agents[1].state.why
-            if actions[1] == Action.FORWARD:
-                held_forwards += 1
-                assert actions[0] == Action.FORWARD  # only in the lead's steps forward: free in team path
-        for i, a in enumerate(actions):
-            world.step(i, a)
-    assert entry.rejected and team.agents[0].state.memory_rejections == 1
-    assert held_steps > 0 and held_forwards > 0  # it explored meanwhile, instead of turning on the spot
-    assert math.dist(world.poses[1][:2], start[:2]) > 0.5
-    assert team.agents[1]._memory_goal is None  # freed by the rejection, in the same step
-    assert "walking teammate" not in team.agents[1].state.why
-
-
-def test_with_a_nearest_ratio_the_team_walks_to_the_nearest_plausible_remembered_instance():
-    from goalvlm.memory import ObjectMemory
-    from goalvlm.policy import nearest_entry
-
-    def lead(ratio, agents_xy):
-        cfg = small_cfg()
-        cfg.policy.memory_nearest_ratio = ratio
-        memory = ObjectMemory(ExactWords(), match_threshold=0.99)
-        best = memory.add("refrigerator", 2.5, 1.5, 0.9)
-        near = memory.add("refrigerator", -1.0, 1.0, 0.8)  # 0.8 / 0.9 of the best
-        memory.add("refrigerator", -2.0, -0.2, 0.35)  # nearest of all, but an unlikely sighting
-        memory.add("sofa", -2.0, -1.0, 0.9)
-        world = BoxWorld(cfg, [(x, y, 0.0) for x, y in agents_xy])
-        team = Team([NavigationAgent(cfg, i, memory=memory) for i in range(len(agents_xy))])
-        team.step([world.observe(i)[0] for i in range(len(agents_xy))])  # poses known
-        team.start_subtask("refrigerator")
-        return [a._memory_goal for a in team.agents], best, near
-
-    goals, best, near = lead(None, [(-2.0, -1.0), (2.0, 1.0)])
-    assert goals == [best, best]  # the best match, wherever the agents stand
-    goals, best, near = lead(0.9, [(-2.0, -1.0), (2.0, -1.5)])
-    assert goals == [best, best]  # the near one is ranked below 0.9 x the best
-    goals, best, near = lead(0.8, [(-2.0, -1.0), (2.0, -1.5)])
-    assert goals == [near, near]  # one lead for the team: the one nearest to any agent (agent 0)
-    goals, best, near = lead(0.8, [(2.0, 1.0)])
-    assert goals == [best]  # alone near the best one
-    assert nearest_entry([(0.0, 0.0), (3.0, 1.0)], [near, best]) is best  # nearest to any of the positions
-    with pytest.raises(ValueError):
-        nearest_entry([(0.0, 0.0)], [])
 
 
 class ConstantGateReasoner:
@@ -747,49 +689,12 @@ def test_the_value_map_paints_the_reasoners_gate_or_only_the_detectors_goal_scor
     assert agent._step_confidence(None) == pytest.approx(0.9 if confidence == "gate" else 0.0)
 
 
-def test_an_agent_steps_forward_with_a_teammate_instead_of_a_correction_that_can_wait():
-    def walk(step_with):
-        cfg = small_cfg()
-        cfg.coordination.step_with_teammates = step_with
-        goal_id = len(world_boxes())
-        world = BoxWorld(cfg, [(-2.0, -1.0, 0.0), (-2.0, -0.4, 0.0)])
-        detectors = [GoalBoxDetector(goal_id) for _ in range(2)]
-        team = Team([NavigationAgent(cfg, i, detector=detectors[i]) for i in range(2)])
-        team.start_subtask("refrigerator")
-        joined = alone = 0  # steps taken with a teammate; steps where one agent alone stepped forward
-        actions = []
-        for _ in range(300):
-            actions = team.step(observe_all(world, detectors))
-            if Action.STOP in actions:
-                break
-            alone += actions.count(Action.FORWARD) == 1
-            for i, a in enumerate(actions):
-                before = world.poses[i]
-                world.step(i, a)
-                if team.agents[i].state.why.startswith("stepping with a teammate"):
-                    joined += 1
-                    assert a == Action.FORWARD and Action.FORWARD in actions[:i] + actions[i + 1:]
-                    assert world.poses[i][:2] != before[:2]  # the straight step was clear: it moved
-        assert Action.STOP in actions
-        x, y, _ = world.poses[actions.index(Action.STOP)]
-        assert dist_to_goal(x, y) <= cfg.goal.success_radius_m
-        return joined, alone
-
-    joined_off, alone_off = walk(None)
-    joined_on, alone_on = walk(0.5)
-    assert joined_off == 0 and joined_on > 0
-    # every step where only one agent moves costs the team's path a full step: there are fewer of them
-    assert alone_on < alone_off
-
-
-@pytest.mark.parametrize("reasoner_rank", [False, True])
-def test_the_reasoner_picks_which_remembered_instance_a_description_means_by_its_place(reasoner_rank):
+def test_among_instances_the_named_labels_rank_alike_a_description_walks_to_the_best_detection():
     from goalvlm.backends.prior import PriorReasoner
     from goalvlm.memory import ObjectMemory
     from goalvlm.text import get_text_encoder
 
     cfg = small_cfg("goalvlm")
-    cfg.policy.memory_reasoner_rank = reasoner_rank
     memory = ObjectMemory(get_text_encoder())
     kitchen_book = memory.add("book", 2.0, -1.5, 0.95)  # the better detection, beside a stove and a fridge
     bedroom_book = memory.add("book", -2.0, 1.5, 0.70)
@@ -803,7 +708,7 @@ def test_the_reasoner_picks_which_remembered_instance_a_description_means_by_its
     agent.start_subtask("the yellow book on the bookshelf in the bedroom")
     # both books have a bookshelf beside them: the named labels do not decide
     assert [s for s, _ in memory.head_noun_ranked("the yellow book on the bookshelf in the bedroom")] == [1, 1]
-    assert agent._memory_goal is (bedroom_book if reasoner_rank else kitchen_book)
+    assert agent.lead is kitchen_book and bedroom_book is not kitchen_book
 
 
 @pytest.mark.parametrize("max_leads", [1, 2])
@@ -819,14 +724,14 @@ def test_after_a_rejected_remembered_instance_the_next_one_is_walked_to_up_to_me
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
     agent = NavigationAgent(cfg, 0, memory=memory)
     agent.start_subtask("refrigerator")
-    assert agent._memory_goal is first
+    assert agent.lead is first
     leads = []
     for _ in range(200):
         agent.perceive(world.observe(0)[0])
         world.step(0, agent.act())
-        if agent._memory_goal is not None and (not leads or leads[-1] is not agent._memory_goal):
-            leads.append(agent._memory_goal)
-        if second.rejected or (first.rejected and agent._memory_goal is None):
+        if agent.lead is not None and (not leads or leads[-1] is not agent.lead):
+            leads.append(agent.lead)
+        if second.rejected or (first.rejected and agent.lead is None):
             break
     assert first.rejected
     if max_leads == 1:
@@ -926,7 +831,7 @@ def test_a_description_walks_first_to_the_remembered_instance_whose_colour_it_na
     else:
         assert yellow.colour is None  # nothing is kept that nothing uses
     agent.start_subtask("the yellow book on the shelf in the kitchen")
-    assert agent._memory_goal is (yellow if colour_weight else red)
+    assert agent.lead is (yellow if colour_weight else red)
 
 
 @pytest.mark.parametrize("sofa_at, stops", [((0.45, 0.6), True), ((-2.5, -1.5), False), (None, False)])
@@ -979,16 +884,13 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     assert agent._goal_anchors == set()
 
 
-@pytest.mark.parametrize("persist", [True, False])
-def test_a_remembered_instance_rejected_for_a_description_is_offered_again_on_the_next_subtask(persist):
-    """Not *the* refrigerator the description names, but still a refrigerator: with
-    description_rejections_persist off the rejection lasts the subtask only; a bare category's lasts."""
+def test_a_remembered_instance_rejected_for_a_description_stays_rejected_on_the_next_subtask():
+    """A remembered instance looked at up close without confirming the goal is never offered again."""
     from goalvlm.memory import ObjectMemory
 
     cfg = small_cfg()
     cfg.policy.start_scan_turns = 0
     cfg.policy.memory_max_leads = 1
-    cfg.policy.description_rejections_persist = persist
     memory = ObjectMemory(ExactWords(), match_threshold=0.99)
     fridge = memory.add("refrigerator", -1.0, 1.2, 0.9)  # no detector: the look there never confirms it
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
@@ -996,7 +898,7 @@ def test_a_remembered_instance_rejected_for_a_description_is_offered_again_on_th
 
     def walk_until_rejected(goal: str) -> None:
         agent.start_subtask(goal)
-        assert agent._memory_goal is fridge
+        assert agent.lead is fridge
         for _ in range(200):
             agent.perceive(world.observe(0)[0])
             world.step(0, agent.act())
@@ -1006,8 +908,6 @@ def test_a_remembered_instance_rejected_for_a_description_is_offered_again_on_th
 
     walk_until_rejected(DESCRIPTION)
     agent.start_subtask("sofa")
-    assert fridge.rejected == persist
-    if not persist:
-        walk_until_rejected("refrigerator")  # a bare category's rejection: this is no refrigerator at all
-        agent.start_subtask("sofa")
-        assert fridge.rejected
+    assert fridge.rejected
+    agent.start_subtask("refrigerator")
+    assert agent.lead is None  # not offered to a later goal either

@@ -15,6 +15,7 @@ from goalvlm.backends.prior import PriorReasoner
 from goalvlm.clients import ReasonerClient
 from goalvlm.config import GoalVLMConfig
 from goalvlm.perception import FrontierQuery, ReasonRequest
+from pydantic import ValidationError
 
 LIMIT_MB = 0.5
 
@@ -120,8 +121,12 @@ def test_body_over_the_limit_is_413(server):
 
 
 def test_unknown_backend_is_refused_at_startup():
+    with pytest.raises(ValidationError, match=r"reasoner\.backend\n  Input should be 'prior', 'openai'"):
+        GoalVLMConfig.load(reasoner={"backend": "gpt5"})  # the config refuses the name
+    cfg = GoalVLMConfig()
+    cfg.reasoner.backend = "gpt5"  # type: ignore[assignment]  # assignment is not validated: the app still checks
     with pytest.raises(UnknownBackend, match="unknown reasoner backend 'gpt5'"):
-        reasoner_app_factory()(GoalVLMConfig.load(reasoner={"backend": "gpt5"}))
+        reasoner_app_factory()(cfg)
 
 
 def test_an_unreachable_chat_endpoint_is_503():

@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from goalvlm.allocation import Proposal
 from goalvlm.config import MappingConfig
 from goalvlm.frontiers import Frontier
 from goalvlm.geometry import MapFrame
 from goalvlm.goal_projector import ConfirmedGoal
 from goalvlm.messages import AgentState, AssignedFrontier, FrontierUtilities, MapUpdate, SharedGoal
-from goalvlm.policy import Proposal
 from goalvlm.runtime.exchange import (
     MAX_SHARED_GOAL_CELLS,
     apply_update,

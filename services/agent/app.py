@@ -26,6 +26,7 @@ import time
 from typing import Any
 
 import numpy as np
+from goalvlm.allocation import Proposal, allocate_team
 from goalvlm.bus import (
     AliveChange,
     Node,
@@ -43,7 +44,7 @@ from goalvlm.bus import (
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
 from goalvlm.messages import AgentState, Assignment, Command, Event, FusedMap, Observation, Task
-from goalvlm.policy import AgentObservation, NavigationAgent, Proposal, allocate_team, approacher, goal_distance_cells
+from goalvlm.policy import AgentObservation, NavigationAgent
 from goalvlm.runtime.exchange import (
     confirmed_goal,
     held_frontiers,
@@ -56,6 +57,7 @@ from goalvlm.runtime.exchange import (
     waypoint_cell,
 )
 from goalvlm.runtime.settings import RuntimeSettings
+from goalvlm.team import approacher, goal_distance_cells
 
 from services.common.bus_service import configure_logging, mark_ready, open_node, serve_diag, stop_on_signals
 

@@ -20,6 +20,7 @@ import time
 from typing import Any
 
 import numpy as np
+from goalvlm.allocation import allocate_team
 from goalvlm.bus import (
     AliveChange,
     Node,
@@ -41,7 +42,6 @@ from goalvlm.messages import (
     SharedGoal,
     Task,
 )
-from goalvlm.policy import allocate_team
 from goalvlm.runtime.exchange import apply_update, batch_held_frontiers, channel_names, proposal_from_message
 from goalvlm.runtime.settings import RuntimeSettings
 

@@ -13,7 +13,7 @@ import traceback
 
 
 def _pin_one_core() -> None:
-    # the floors in the issues are per core; pin before numpy/torch spin up thread pools
+    # speeds are stated and compared per core; pin before numpy/torch spin up thread pools
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     if hasattr(os, "sched_setaffinity"):

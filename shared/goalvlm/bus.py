@@ -19,9 +19,8 @@ Key space (``<m>`` = mission name, ``<id>`` = agent id, both plain segments ``[A
     goalvlm/<m>/alive/<service>/<id>    liveliness token of every running service
     goalvlm/<m>/claim/<service>/<id>/<zid>  liveliness token while a replica claims an id
 
-Two additions to the DESIGN sketch: ``cmd_result`` and ``vehicle`` per agent, and frontier utilities
-keyed per agent (one key per publisher, so drops are counted per agent and fusion subscribes with
-``key_all_frontier_utilities``).
+Frontier utilities are keyed per agent (one key per publisher), so drops are counted per agent and fusion
+subscribes to all of them with ``key_all_frontier_utilities``.
 
 Sessions: ``peer`` mode is for tests and the local launcher -- TCP on 127.0.0.1 only, multicast scouting
 off (gossip on, so peers that connect to one listener find each other); ``client`` mode connects to a

@@ -1,19 +1,73 @@
 """One typed configuration for the whole system.
 
 Every constant of the GoalVLM method is a named default here. A config is loaded
-from an optional YAML file and then from the environment (``GOALVLM_`` prefix,
-``__`` between nesting levels, e.g. ``GOALVLM_MAPPING__RESOLUTION_M=0.1``).
+from an optional YAML file and then from the environment, which overrides the file.
+
+Naming scheme of the environment (one for the method, one for process wiring):
+
+- ``GOALVLM_<SECTION>__<FIELD>`` sets one field of this config, e.g. ``GOALVLM_MAPPING__RESOLUTION_M=0.1``
+  (``GOALVLM_<SECTION>`` alone takes a whole section as JSON);
+- ``GOALVLM_RUNTIME_<NAME>`` is a setting of the distributed runtime (``goalvlm.runtime.settings``), not of
+  this config;
+- ``GOALVLM_MODELS_DIR`` and ``GOALVLM_RECORDINGS_DIR`` are read by ``compose.yaml`` on the host
+  (``NOT_CONFIG_VARIABLES``).
+
+Nothing is silently ignored: an unknown key of a YAML file or of the arguments, and any other ``GOALVLM_``
+variable, raise ``UnknownConfigKey`` (a ``ValueError``) naming the nearest valid key; names of backends,
+policies and modes are ``Literal`` types, so a misspelled value is refused by validation.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
+import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+# the names a config may give; the CLIs take their ``choices`` from these (``typing.get_args``)
+PolicyName = Literal["goalvlm", "nearest-frontier", "random"]  # goalvlm.policy.POLICIES
+Allocation = Literal["greedy", "optimal", "none"]  # goalvlm.coordination.allocate
+DetectorBackend = Literal["sim", "sam3", "http"]  # goalvlm.backends.DETECTORS
+ReasonerBackend = Literal["prior", "openai", "transformers", "http"]  # goalvlm.backends.REASONERS
+ChainMode = Literal["all", "chain"]  # goalvlm.backends.prompt_chain
+BusMode = Literal["peer", "client"]  # goalvlm.bus.make_config
+FrameSource = Literal["recording", "realsense", "none"]  # goalvlm.drone.sources.open_source; none: no camera
+PoseSource = Literal["vehicle", "recording"]
+MocapForward = Literal["none", "vision_position_estimate", "odometry"]
+RGBCodec = Literal["zlib", "png", "jpeg"]  # goalvlm.messages.Observation.rgb_codec
+
+ENV_PREFIX = "GOALVLM_"
+RUNTIME_ENV_PREFIX = "GOALVLM_RUNTIME_"  # goalvlm.runtime.settings.RuntimeSettings checks these
+# GOALVLM_ variables that are no setting of either: compose.yaml reads them on the host (volume sources)
+NOT_CONFIG_VARIABLES = frozenset({"GOALVLM_MODELS_DIR", "GOALVLM_RECORDINGS_DIR"})
+
+
+class UnknownConfigKey(ValueError):
+    """A config file, the arguments or the environment name a setting that does not exist."""
+
+
+def nearest_name(name: str, candidates: Iterable[str]) -> str | None:
+    """The candidate most like ``name`` (``difflib``), however far; None when there is none."""
+    found = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.0)
+    return found[0] if found else None
+
+
+def unknown_names_message(kind: str, unknown: list[tuple[str, str | None]], where: str) -> str:
+    """One line: ``unknown config key 'a.b' in FILE; did you mean 'a.c'?`` (several: all of them)."""
+    def hint(suggestion: str | None) -> str:
+        return f"did you mean {suggestion!r}?" if suggestion else "there is no such setting"
+
+    if len(unknown) == 1:
+        name, suggestion = unknown[0]
+        return f"unknown {kind} {name!r} in {where}; {hint(suggestion)}"
+    listed = ", ".join(f"{name!r} ({hint(suggestion)})" for name, suggestion in unknown)
+    return f"unknown {kind}s in {where}: {listed}"
 
 
 class _Section(BaseModel):
@@ -208,7 +262,7 @@ class PlanningConfig(_Section):
 
 
 class PolicyConfig(_Section):
-    name: str = "goalvlm"  # goalvlm | nearest-frontier | random
+    name: PolicyName = "goalvlm"  # goalvlm | nearest-frontier | random
     # w in U = (1-w) s_vlm + w v_ucb. 0.15 against 0.35, train 0-15 / 16-31: SR 0.784 -> 0.814 / 0.773 -> 0.711,
     # SPL 0.328 -> 0.326 / 0.330 -> 0.289: no gain that holds. 0 (no value map in U), train 0-31 chains: SR 0.778
     # -> 0.753, SPL 0.329 -> 0.328, although per choice the UCB points away from the goal (docs/results.md)
@@ -238,21 +292,9 @@ class PolicyConfig(_Section):
     # SPL sum -0.66) for +2.5 % agent steps/s with the sim detector: for slow detectors only
     landmark_every_steps: int = Field(1, ge=1)
     memory_match_threshold: float = 0.80
-    # which remembered instance to walk to: None, the best match (similarity x score); a ratio r, the one
-    # nearest to the team (straight line) of those ranked at least r x the best -- any instance of a category
-    # goal succeeds, so a nearer, almost as likely one saves the walk (description goals keep their ranking
-    # by the landmarks they name). 0.8 against None (with single_memory_approacher), train 0-15 chains: goalvlm SR
-    # 0.773 -> 0.773, SPL 0.353 -> 0.363; nearest frontier 0.794 -> 0.794, 0.409 -> 0.396: noise-sized, not the default
-    memory_nearest_ratio: float | None = Field(None, gt=0, le=1)
     # a description's remembered instances are ranked by the other labels it names seen within this radius
     # ("the lamp next to the bed": the lamp with a bed beside it)
     memory_relation_radius_m: float = Field(2.0, gt=0)
-    # among remembered instances of a description's head noun that the named labels rank alike, walk to the
-    # one whose place the reasoner rates best (asked as for frontiers, with the labels remembered near each;
-    # goalvlm with reasoning only), not to the best-scored detection: the detector scored the head noun alone.
-    # Against off, train 0-15 / 16-31 chains: SR 0.773 -> 0.763 / 0.794 -> 0.732, SPL 0.353 -> 0.356 / 0.357 ->
-    # 0.328 (paired first differing subtasks +1 / -0, SPL sum +0.22 / +0 / -3, -0.40): not the default
-    memory_reasoner_rank: bool = False
     # > 0: remember the colour each instance's masks show (needs RGB; goalvlm.appearance), and rank the
     # remembered instances of a description's head noun that the named labels rank alike by their detection
     # score less this much per unit of distance (L*a*b*, lightness halved) between their colour and the one
@@ -270,10 +312,6 @@ class PolicyConfig(_Section):
     # docs/results.md). 3 against 1, train 0-15 chains: goalvlm SR 0.773 -> 0.794, SPL 0.353 -> 0.398
     # (paired whole chains SPL +0.045 [+0.006, +0.083]); nearest frontier SR 0.794 -> 0.835, SPL 0.409 -> 0.422
     memory_max_leads: int = Field(3, ge=1)
-    # a remembered instance looked at and not confirmed for a description goal ("the red mug on the desk") is
-    # rejected for the rest of the episode (True) or for that subtask only (False): it is still a mug
-    # (False against True, train 0-31 N=1 chains: one episode differs, SR +0.000, SPL +0.003: too little to go by)
-    description_rejections_persist: bool = True
     memory_arrival_radius_m: float = 1.0  # at a remembered instance: look around for confirmation
     memory_look_steps: int = 12  # a full turn of 30-degree steps; then the memory entry is rejected
     # a description goal detected without its head noun points at what the object is on or next to: walk up
@@ -305,29 +343,6 @@ class PolicyConfig(_Section):
     # +2/-2 successes, SPL sum +0.33 / +3/-3, +0.43; val 50 (reported, not tuned on): SR 0.766 -> 0.749,
     # SPL 0.301 -> 0.301. Not the default: no gain that holds, and every ablation was measured with None.
     distance_scale_m: float | None = Field(None, gt=0)
-    # a detour budget instead of a distance price: only frontiers at most this much (m, path) farther than the
-    # nearest one compete (up to K by priority, the nearest always among them), and the reasoner and the value
-    # map alone choose among them (distance_weight is not applied). 0 is Yamauchi's rule. None: every frontier
-    # competes, priced by distance_weight. 2 m, train 0-15 / 16-31 chains: SR 0.784 -> 0.742 / 0.773 -> 0.711,
-    # SPL 0.328 -> 0.333 / 0.330 -> 0.338 (nearest frontier there: 0.814 / 0.385, 0.742 / 0.314): not the default.
-    # Tried before it, on train 0-15 / 16-31 chains: a gate that let the utility choose only where the
-    # reasoner scored its best candidate >= 3x the median of the K (else the nearest of every frontier; it fell
-    # back in 60-90 % of choices): SR 0.784 -> 0.763 / 0.773 -> 0.701, SPL 0.328 -> 0.335 / 0.330 -> 0.309.
-    detour_slack_m: float | None = Field(None, ge=0.0)
-    # plan a tour instead of choosing one frontier at a time (goalvlm only; 0: off): over this many frontiers
-    # (the K candidates, then the nearest others), go first where the tour's expected walk until the goal is
-    # found is least (goalvlm.tour), each frontier weighted (1 - tour_semantic_weight) / n + tour_semantic_weight
-    # x its share of the semantic utility ((1-w) s_vlm + w v_ucb); distance_weight is not applied (the tour
-    # prices the walk). 6 against off, train 0-31 chains (defaults SR 0.778 / SPL 0.329, nearest frontier
-    # 0.778 / 0.350): weight 0.5 SR 0.742 / SPL 0.338; weight 0 (a pure minimum-latency sweep) 0.763 / 0.337;
-    # (val 50: 0.756 / 0.303 against 0.766 / 0.301); weight 0.5 with geodesic paths 0.747 / 0.333: a tour
-    # sweeps no better than Yamauchi's nearest-first here (frontiers are mostly cleared from afar, not
-    # visited). Not the default
-    tour_frontiers: int = Field(0, ge=0, le=10)
-    tour_semantic_weight: float = Field(0.5, ge=0.0, le=1.0)
-    # the tour's paths between frontiers: "bound" (straight line or the difference of the paths from the agent,
-    # whichever is longer: no march) or "geodesic" (marched from each frontier on 20 cm blocks)
-    tour_paths: Literal["bound", "geodesic"] = "bound"
     switch_margin: float = 0.15  # keep the current frontier unless another is this much better
     frontier_arrival_m: float = 0.5
     arrival_look_steps: int = 6  # at a frontier waypoint that is still a frontier: turn this long, then skip it
@@ -357,7 +372,7 @@ class PolicyConfig(_Section):
 
 
 class CoordinationConfig(_Section):
-    allocation: str = "greedy"  # greedy | optimal | none
+    allocation: Allocation = "greedy"  # greedy | optimal | none
     neighbour_radius_m: float = 1.5  # frontiers this close to a taken one are removed too
     # once the goal is confirmed only the agent nearest to it walks there (the team's path length counts
     # each step some agent moves); the others turn on the spot, which keeps them looking
@@ -369,37 +384,10 @@ class CoordinationConfig(_Section):
     # Against off, train 0-15 / 16-31 chains: goalvlm SR 0.784 -> 0.773 / 0.773 -> 0.794, SPL 0.328 -> 0.353 /
     # 0.330 -> 0.357; nearest frontier 0.814 -> 0.794, 0.385 -> 0.409 on 0-15
     single_memory_approacher: bool = True
-    # an agent held back from a remembered instance explores instead of looking around, stepping forward only
-    # in the steps the walking teammate steps forward too (free in team path length; a wrong lead then costs
-    # the team less search). Against off, train 0-15 chains: goalvlm SR 0.773 -> 0.753, SPL 0.353 -> 0.363;
-    # nearest frontier 0.794 -> 0.804, 0.409 -> 0.392 (paired first differing subtasks +1 / -2 and +1 / -1):
-    # the SR the hold costs on val is not won back this way; not the default
-    held_explore_in_step: bool = False
-    # the team's path counts, per step, the farthest any agent moved: a step forward while every teammate
-    # turns costs as much as all stepping forward together. With this on, an exploring agent about to step
-    # forward while a teammate that explores turns makes a 10-degree turn instead (alternating sides, at
-    # most this many steps in a row; 0: off), so the steps forward of the team fall together more often.
-    # 1 against off, goalvlm on train 0-31 chains (defaults SR 0.778 / SPL 0.329): SR 0.691, SPL 0.306 (path
-    # overhead 1.41-1.45 in the other train runs -> 1.31, but budget failures 28-29 -> 42: teammates look
-    # around in bursts of 30-degree turns); with move_together_small_turns_only 0.773 / 0.340 (overhead
-    # 1.39). Not the default: the gain is noise-sized, and it changes every policy's rows (nearest frontier's)
-    move_together_max_wait: int = Field(0, ge=0)
-    # the other way round: an agent about to make a heading correction while a teammate steps forward steps
-    # forward too, when a straight step still brings it at least this share of a step nearer its goal on the
-    # plan's distance field (None: off); the correction is made on a later step, for free in path length.
-    # Against off, train 0-15 chains (goalvlm 0.773 / 0.353, nearest frontier 0.794 / 0.409): 0.5 (up to ~60
-    # degrees off the plan) goalvlm SR 0.680, SPL 0.328, nearest frontier 0.804 / 0.365 (path overhead 1.39 ->
-    # 1.27, but an agent walking askew looks askew: its camera faces explored space, not the frontier); 0.9
-    # (~25 degrees) goalvlm 0.814 / 0.381, nearest frontier 0.794 / 0.357. Paired first differing subtasks
-    # +2 / -4 and +3 / -2 successes at 0.9: no gain that holds, not the default
-    step_with_teammates: float | None = Field(None, gt=0.0, le=1.0)
-    # wait only for a teammate's 10-degree turn (a correction: it walks on next step), not a 30-degree one
-    # (it looks around, and keeps turning)
-    move_together_small_turns_only: bool = False
 
 
 class DetectorConfig(_Section):
-    backend: str = "sim"  # sim | sam3 | http
+    backend: DetectorBackend = "sim"  # sim | sam3 | http
     url: str = "http://127.0.0.1:8101"
     checkpoint: str | None = None  # local folder of a transformers Sam3Model checkpoint
     batch_window_ms: float = 5.0
@@ -414,7 +402,7 @@ class DetectorConfig(_Section):
 
 
 class ReasonerConfig(_Section):
-    backend: str = "prior"  # prior | openai | transformers | http
+    backend: ReasonerBackend = "prior"  # prior | openai | transformers | http
     url: str = "http://127.0.0.1:8102"
     openai_base_url: str = "http://127.0.0.1:8000/v1"
     openai_model: str = "SpaceOM"
@@ -422,7 +410,7 @@ class ReasonerConfig(_Section):
     timeout_s: float = 5.0
     device: str = "auto"
     prompt_version: str = "reasoner_v1"  # goalvlm/prompts/<version>.yaml
-    chain_mode: str = "all"  # all (one model call for the four stages) | chain (one call per stage)
+    chain_mode: ChainMode = "all"  # all (one model call for the four stages) | chain (one call per stage)
     openai_api_key: str | None = None
     # the server (goalvlm serve reasoner)
     host: str = "127.0.0.1"
@@ -442,7 +430,7 @@ class SimConfig(_Section):
 
 class BusConfig(_Section):
     mission: str = "default"
-    mode: str = "peer"  # peer (loopback, no multicast) | client (connect to zenohd)
+    mode: BusMode = "peer"  # peer (loopback, no multicast) | client (connect to zenohd)
     connect: list[str] = Field(default_factory=list)
     listen: list[str] = Field(default_factory=list)
 
@@ -474,15 +462,15 @@ class GatewayConfig(_Section):
     watchdog_s: float = 5.0  # no command for this long while flying: hold
     arming_enabled: bool = False  # the arming interlock; also opened by an explicit enable_arming command
     auto_takeoff: bool = False  # with arming enabled: GUIDED, arm and take off at start
-    source: str = "recording"  # recording | realsense | none (no camera)
+    source: FrameSource = "recording"  # recording | realsense | none (no camera)
     recording_path: str | None = None
     recording_loop: bool = False
     frame_hz: float = 5.0
-    pose_source: str = "vehicle"  # vehicle (autopilot pose at capture time) | recording
+    pose_source: PoseSource = "vehicle"  # vehicle (autopilot pose at capture time) | recording
     camera_offset_m: float = 0.0  # camera above the vehicle's reference point
     camera_elevation_deg: float = 0.0
-    mocap_forward: str = "none"  # none | vision_position_estimate | odometry (recorded poses -> autopilot)
-    rgb_codec: str = "zlib"  # zlib | png | jpeg
+    mocap_forward: MocapForward = "none"  # none | vision_position_estimate | odometry (recorded poses -> autopilot)
+    rgb_codec: RGBCodec = "zlib"  # zlib | png | jpeg
 
 
 class GoalVLMConfig(BaseSettings):
@@ -513,18 +501,27 @@ class GoalVLMConfig(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # called on every construction, before any source is read: nothing unknown is silently ignored
+        init_kwargs = getattr(init_settings, "init_kwargs", None)
+        if isinstance(init_kwargs, Mapping):
+            check_config_keys(init_kwargs, "the arguments")
+        check_config_environment()
         # environment overrides the file, which overrides the defaults
         return (env_settings, init_settings)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> GoalVLMConfig:
+        """The file's settings (YAML), then ``overrides`` (section -> dict), then the environment.
+        Raises ``UnknownConfigKey`` for a key or ``GOALVLM_`` variable that names no setting."""
         data: dict[str, Any] = {}
         if path is not None:
             text = Path(path).read_text()
             loaded = yaml.safe_load(text) or {}
             if not isinstance(loaded, dict):
                 raise ValueError(f"config file {path} must hold a mapping, got {type(loaded).__name__}")
+            check_config_keys(loaded, str(path))
             data = loaded
+        check_config_keys(overrides, "the arguments of GoalVLMConfig.load")
         data.update(overrides)
         return cls(**data)
 
@@ -539,3 +536,49 @@ class GoalVLMConfig(BaseSettings):
     @property
     def turn_rad(self) -> float:
         return math.radians(self.planning.turn_deg)
+
+
+def config_sections() -> dict[str, list[str]]:
+    """Section name -> its field names, as a file or ``GOALVLM_<SECTION>__<FIELD>`` spells them."""
+    return {name: list(field.annotation.model_fields) for name, field in GoalVLMConfig.model_fields.items()}
+
+
+def check_config_keys(data: Mapping[Any, Any], where: str) -> None:
+    """Raise ``UnknownConfigKey`` when ``data`` (section -> mapping of fields, as in a YAML file) names a
+    section or a field that does not exist, with the nearest valid key of each."""
+    sections = config_sections()
+    unknown: list[tuple[str, str | None]] = []
+    for key, value in data.items():
+        name = str(key)
+        if name not in sections:
+            unknown.append((name, nearest_name(name, sections)))
+        elif isinstance(value, Mapping):
+            for sub in value:
+                if str(sub) not in sections[name]:
+                    nearest = nearest_name(str(sub), sections[name])
+                    unknown.append((f"{name}.{sub}", nearest and f"{name}.{nearest}"))
+    if unknown:
+        raise UnknownConfigKey(unknown_names_message("config key", unknown, where))
+
+
+def config_env_names() -> list[str]:
+    """Every ``GOALVLM_<SECTION>__<FIELD>`` variable this config reads."""
+    return [f"{ENV_PREFIX}{section}__{name}".upper() for section, names in config_sections().items() for name in names]
+
+
+def check_config_environment(environ: Mapping[str, str] | None = None) -> None:
+    """Raise ``UnknownConfigKey`` for a ``GOALVLM_`` variable (any case, as pydantic-settings reads them)
+    that is no field of this config, no ``GOALVLM_RUNTIME_`` setting and none of ``NOT_CONFIG_VARIABLES``,
+    naming the nearest valid variable (of the config or of the runtime settings)."""
+    environ = os.environ if environ is None else environ
+    fields = config_env_names()
+    valid = set(fields) | {f"{ENV_PREFIX}{section}".upper() for section in config_sections()} | NOT_CONFIG_VARIABLES
+    unknown = [name for name in environ if name.upper().startswith(ENV_PREFIX)
+               and not name.upper().startswith(RUNTIME_ENV_PREFIX) and name.upper() not in valid]
+    if not unknown:
+        return
+    from goalvlm.runtime.settings import runtime_env_names
+
+    candidates = fields + runtime_env_names()
+    found = [(name, nearest_name(name.upper(), candidates)) for name in sorted(unknown)]
+    raise UnknownConfigKey(unknown_names_message("config variable", found, "the environment"))

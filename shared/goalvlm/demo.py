@@ -2,7 +2,8 @@
 
 Writes, under ``--out``: ``episode.png`` (top-down house with targets and trajectories, and the team's fused
 map), ``summary.json`` (per-subtask success, SPL, DTG, why each agent stopped) and ``episode.json`` (the
-episode itself, replayable). ``--synthetic`` runs the older analytic walk through the mapper instead.
+episode itself, replayable). ``--synthetic`` runs the mapper alone on an analytic house instead
+(``goalvlm.synthetic_demo``).
 
 The distributed version of the same job (every service a process, over Zenoh) is ``goalvlm run``.
 """

@@ -28,7 +28,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PR_SET_PDEATHSIG = 1
@@ -229,6 +229,8 @@ class Progress:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from goalvlm.config import PolicyName
+
     p = argparse.ArgumentParser(prog="goalvlm run", description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", type=int, default=2)
     p.add_argument("--episodes", type=int, default=1)
@@ -238,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--house", default="default", choices=["default", "small"])
     p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: the config's, 500)")
     p.add_argument("--max-subtasks", type=int, default=None, help="play only the first K subtasks of each episode")
-    p.add_argument("--policy", default=None, choices=["goalvlm", "nearest-frontier", "random"])
+    p.add_argument("--policy", default=None, choices=get_args(PolicyName))
     p.add_argument("--no-memory", action="store_true", help="agents without the object memory (faster start)")
     p.add_argument("--out", default=None, help="run folder (default runs/run-<time>)")
     p.add_argument("--config", default=None, help="YAML config for every service")
@@ -278,6 +280,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.agents < 1 or args.episodes < 1:
         print("goalvlm run: --agents and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.runtime.settings import check_runtime_environment
+
+    try:  # every child reads the file and the environment: refuse a mistake before any of them starts
+        GoalVLMConfig.load(args.config)
+        check_runtime_environment()
+    except (OSError, ValueError) as exc:
+        print(f"goalvlm run: bad config: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out or f"runs/run-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     mission = args.mission or f"run{os.getpid()}"

@@ -13,9 +13,10 @@ Positions are world ``(x, y)`` metres (``goalvlm.geometry``). The encoder is any
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -55,6 +56,21 @@ class MemoryEntry:
         }
 
 
+@dataclass(frozen=True)
+class MemoryOp:
+    """One change an agent made to its replica of the team memory, replayed on the team memory itself:
+    a sighting (``add``), or a verdict on an entry (``reject``, ``clear``)."""
+
+    kind: Literal["add", "reject", "clear"]
+    label: str = ""
+    x: float = 0.0
+    y: float = 0.0
+    score: float = 0.0
+    step: int | None = None
+    colour: tuple[float, float, float] | None = None
+    entry_id: int | None = None
+
+
 def _normalise_label(label: str) -> str:
     return " ".join(label.strip().lower().split())
 
@@ -83,6 +99,11 @@ class ObjectMemory:
         self.relation_radius_m = float(relation_radius_m)
         self._entries: dict[int, MemoryEntry] = {}
         self._next_id = 0
+        self._embeddings: dict[str, np.ndarray] = {}
+        # a replica records what its owner changed, for the team memory (``take_ops``, ``refresh_from``)
+        self.records_ops = False
+        self._ops: list[MemoryOp] = []
+        self._touched: set[int] = set()
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -91,8 +112,15 @@ class ObjectMemory:
     def entries(self) -> list[MemoryEntry]:
         return list(self._entries.values())
 
+    def by_id(self) -> dict[int, MemoryEntry]:
+        """Every entry by its id (read-only use: the team rules look leads up here)."""
+        return self._entries
+
     def _embed(self, label: str) -> np.ndarray:
-        return np.asarray(self.encoder.encode([label]), dtype=np.float32)[0]
+        cached = self._embeddings.get(label)
+        if cached is None:
+            cached = self._embeddings[label] = np.asarray(self.encoder.encode([label]), dtype=np.float32)[0]
+        return cached
 
     def _nearest_same_label(self, label: str, x: float, y: float) -> MemoryEntry | None:
         best, best_d = None, self.merge_radius_m
@@ -128,7 +156,11 @@ class ObjectMemory:
                 raise ValueError(f"colour must be an RGB triple in [0, 255], got {colour}")
         if score < self.min_score:
             return None
-        return self._insert(label, float(x), float(y), float(score), step, count, rejected, rgb, count)
+        entry = self._insert(label, float(x), float(y), float(score), step, count, rejected, rgb, count)
+        if self.records_ops:
+            self._ops.append(MemoryOp("add", label, float(x), float(y), float(score), step, rgb))
+            self._touched.add(entry.entry_id)
+        return entry
 
     def _insert(
         self, label: str, x: float, y: float, score: float, step: int | None, count: int, rejected: bool,
@@ -232,11 +264,67 @@ class ObjectMemory:
 
     def mark_rejected(self, entry: MemoryEntry | int) -> None:
         """The approach to this entry did not confirm the goal: never offer it again."""
-        self._entry(entry).rejected = True
+        self._set_rejected(self._entry(entry), True)
 
     def clear_rejection(self, entry: MemoryEntry | int) -> None:
         """Offer an entry again: it was rejected for one goal only (not the instance a description named)."""
-        self._entry(entry).rejected = False
+        self._set_rejected(self._entry(entry), False)
+
+    def _set_rejected(self, entry: MemoryEntry, rejected: bool) -> None:
+        entry.rejected = rejected
+        if self.records_ops:
+            self._ops.append(MemoryOp("reject" if rejected else "clear", entry_id=entry.entry_id))
+            self._touched.add(entry.entry_id)
+
+    # ------------------------------------------------------------------ the team memory and its replicas
+    def apply(self, op: MemoryOp) -> set[int]:
+        """Replay a teammate's change; returns the entry ids it touched. A verdict on an entry this memory
+        does not hold (a teammate's stale id) is ignored: verdicts never create entries."""
+        if op.kind == "add":
+            entry = self.add(op.label, op.x, op.y, op.score, step=op.step, colour=op.colour)
+            return set() if entry is None else {entry.entry_id}
+        entry = self._entries.get(int(op.entry_id)) if op.entry_id is not None else None
+        if entry is None:
+            return set()
+        self._set_rejected(entry, op.kind == "reject")
+        return {entry.entry_id}
+
+    def replica(self) -> ObjectMemory:
+        """A copy of this memory for one agent, recording what the agent changes in it."""
+        copy = ObjectMemory(self.encoder, self.match_threshold, self.merge_radius_m, self.min_score,
+                            self.relation_radius_m)
+        copy._embeddings = self._embeddings
+        copy.refresh_from(self)
+        copy.records_ops = True
+        return copy
+
+    def take_ops(self) -> list[MemoryOp]:
+        """The changes recorded since the last call (a replica's share of the team memory's next fold)."""
+        ops, self._ops = self._ops, []
+        return ops
+
+    def refresh_from(self, team: ObjectMemory, touched: set[int] | None = None) -> None:
+        """Make this replica equal to the team memory again: the entries ``touched`` by the last fold, and
+        those this replica changed itself since the last refresh (``None``: every entry). Entry objects are
+        updated in place, so an agent's reference to its lead stays valid."""
+        ids = set(team._entries) | set(self._entries) if touched is None else touched | self._touched
+        for entry_id in ids:
+            source = team._entries.get(entry_id)
+            if source is None:
+                self._entries.pop(entry_id, None)
+                continue
+            mine = self._entries.get(entry_id)
+            if mine is None:
+                self._entries[entry_id] = dataclasses.replace(source)
+            else:
+                for f in dataclasses.fields(source):
+                    setattr(mine, f.name, getattr(source, f.name))
+        if touched is not None and len(self._entries) != len(team._entries):
+            self.refresh_from(team, None)  # a provisional entry the fold did not keep: compare every id
+            return
+        self._entries = dict(sorted(self._entries.items()))
+        self._next_id = team._next_id
+        self._touched = set()
 
     def _entry(self, entry: MemoryEntry | int) -> MemoryEntry:
         entry_id = entry.entry_id if isinstance(entry, MemoryEntry) else int(entry)

@@ -4,8 +4,8 @@ Grids are ``(H, W)`` with ``grid[row, col]``; rows follow ``+y`` and columns ``+
 so the heading ``theta`` (counter-clockwise from ``+x``) of a step ``(d_row, d_col)`` is ``atan2(d_row, d_col)``.
 Distances returned by the grid functions are in cells; the ``*_m`` fields are metres.
 
-The speed budget of one agent step (issue 3: median <= 20 ms on 480 x 480, where one full-map ``skfmm`` call
-takes ~45 ms on one core) is met by two things the ``Planner`` does:
+One agent step has a budget of a median 20 ms on a 480 x 480 map, and one full-map ``skfmm`` call takes ~45 ms
+on one core; the ``Planner`` stays within the budget by two things:
 
 * it marches only inside a window around the agent and the goal (plus a margin), falling back to the
   full map when the goal is unreachable inside the window;

@@ -1,15 +1,17 @@
 """The GoalVLM agent policy (the paper's Algorithm 1) as a step function, plus the baselines.
 
-One ``NavigationAgent`` per robot. A step has three phases, so a team can coordinate between them (in
-process, see ``Team``; or over Zenoh, where the fusion broker does the middle part):
+One ``NavigationAgent`` per robot. A step has four phases, so a team can coordinate between them (in
+process, ``goalvlm.team.Team``; over Zenoh, the fusion broker does the team's part with the same code):
 
 1. ``perceive(obs)`` -- map update, detection of the goal and the landmark vocabulary, GoalProjector
    (``N_confirm`` consecutive consistent detections), value-map update with the step's confidence ``c_t``,
-   and the object memory.
-2. ``propose(fused)`` -- only when the agent needs a new frontier: frontier candidates (up to K) on the
-   fused map and their utilities ``U = (1-w) s_vlm + w v_ucb`` (the policy decides what they are).
-3. ``act(fused, assigned)`` -- approach a confirmed (or remembered) goal and STOP within the success
-   radius, or plan with FMM to the assigned frontier; the discrete controller gives the action.
+   and the sightings for the team's object memory.
+2. ``claims()`` to the team, ``follow(orders)`` from it (``goalvlm.team.decide``): a teammate's goal to
+   adopt, whether to hold back from a goal or a remembered instance a teammate is nearer.
+3. ``propose(fused)`` -- only when ``needs_frontier()``: frontier candidates (up to K) on the fused map and
+   their utilities ``U = (1-w) s_vlm + w v_ucb``; the team allocates them and calls ``assign``.
+4. ``act(fused)`` -- approach a confirmed (or remembered) goal and STOP within the stop radius, or plan
+   with FMM to the assigned frontier; the discrete controller gives the action.
 
 Every decision is inspectable in ``agent.state`` (mode, goal, frontier, why, degraded backends).
 
@@ -29,10 +31,10 @@ import cv2
 import numpy as np
 
 from goalvlm.actions import Action
+from goalvlm.allocation import Proposal, same_frontier
 from goalvlm.appearance import mask_colour
 from goalvlm.config import GoalVLMConfig
-from goalvlm.coordination import allocate, fuse_maps
-from goalvlm.frontiers import Frontier, explored_window, extract_frontiers, keep_candidates
+from goalvlm.frontiers import Frontier, extract_frontiers, keep_candidates
 from goalvlm.geometry import CameraIntrinsics, MapFrame, camera_mount, wrap_angle
 from goalvlm.goal_projector import REJECT_ABANDONED, ConfirmedGoal, GoalObservation, GoalProjector
 from goalvlm.language import broader_name, head_noun, is_description, named_landmarks
@@ -49,7 +51,7 @@ from goalvlm.perception import (
     ReasonResult,
 )
 from goalvlm.planning import Controller, Planner, dilate_mask, traversable_map
-from goalvlm.tour import between_bound_m, between_geodesic_m, first_leg_latencies
+from goalvlm.team import AgentClaims, AgentOrders, goal_distance_cells
 from goalvlm.value_map import ValueMap, ViewRays
 
 POLICIES = ("goalvlm", "nearest-frontier", "random")
@@ -116,16 +118,6 @@ class FrontierChoice:
     position: int | None = None  # the subtask's place in its episode's chain, where the caller knows it
 
 
-@dataclass
-class Proposal:
-    """An agent's frontier candidates and their utilities for allocation."""
-
-    agent_id: int
-    frontiers: list[Frontier]
-    utilities: np.ndarray  # (len(frontiers),) in [0, 1]
-    reason_backend: str = ""
-
-
 class NavigationAgent:
     """One robot's mapper + GoalProjector + value map + frontier scoring + FMM planner + controller.
 
@@ -170,11 +162,8 @@ class NavigationAgent:
         self._steps_since_replan = 0
         self._no_frontier_steps = 0
         self._memory_goal: MemoryEntry | None = None
-        self.memory_candidates: list[MemoryEntry] = []  # this subtask's plausible remembered instances
         self._leads_taken = 0  # remembered instances walked to in this subtask (policy.memory_max_leads)
         self._leads_dropped: set[int] = set()  # entry ids rejected or found unreachable in this subtask
-        # entries this agent rejected for a description goal: not *that* instance, still one of its kind
-        self._rejected_for_description: list[int] = []
         self._goal_head: str | None = None  # a description goal's head noun, prompted to verify it
         self._goal_broader: str | None = None  # a compound object name's broader name, prompted to verify it
         self._check_only_prompts: set[str] = set()  # prompted only to check the goal: not remembered
@@ -185,10 +174,10 @@ class NavigationAgent:
         # to" (the coffee table of "the pink mug on the coffee table"); the agent walks up to look closely
         self._inspect: tuple[float, float] | None = None
         self._inspected: list[tuple[float, float]] = []
-        # set by the team: a teammate is nearer the shared confirmed goal, so this agent looks around instead
-        # of walking (the team's path length counts every step any agent moves)
-        self.hold_approach = False
-        self.hold_memory = False  # a teammate nearer the same remembered instance walks there
+        # the team's orders of this step (``follow``): a teammate is nearer the shared confirmed goal, or the
+        # same remembered instance, so this agent looks around instead of walking (the team's path length
+        # counts every step any agent moves); and whether every teammate is out of frontiers too
+        self._orders = AgentOrders()
         self._lead_look_steps = 0
         # where this step's unconfirmed detection of the goal lies, and how many steps were spent looking
         # back at sightings in a row (a 30-degree turn moves most things out of a 42-degree view)
@@ -212,10 +201,6 @@ class NavigationAgent:
         self._team_bodies: np.ndarray | None = None  # the team trail grown by a body, when the team has it
         self._body_kernel = body_kernel(cfg)
         self._last_proposal: Proposal | None = None
-        self._waits = 0  # steps forward held back in a row by the team (CoordinationConfig.move_together_max_wait)
-        self._wait_side = 1
-        self._steered = False  # this step's action is the controller's, heading for a plan's short-term goal
-        self._last_traversable: np.ndarray | None = None  # the planner's map of the last frontiers (geodesic tours)
         self._arrival_steps = 0
         self._second_pass = False
         self._blacklist: list[tuple[int, int]] = []  # waypoints reached or given up on: not offered again
@@ -256,10 +241,6 @@ class NavigationAgent:
         self._lead_look_steps = 0
         self._leads_taken = 0
         self._leads_dropped.clear()
-        if self.memory is not None:
-            for entry_id in self._rejected_for_description:
-                self.memory.clear_rejection(entry_id)
-        self._rejected_for_description.clear()
         self._inspect = None
         self._inspected = []
         self._blacklist = []
@@ -277,55 +258,23 @@ class NavigationAgent:
             self.state.memory_hits += 1
 
     def _choose_memory_lead(self) -> bool:
-        """Set ``_memory_goal`` to the best remembered instance of the goal not dropped in this subtask."""
-        self.memory_candidates = []
+        """Set ``_memory_goal`` to the best remembered instance of the goal not dropped in this subtask: the
+        best match (similarity x score); for a description goal with no match, the best instance of its head
+        noun by the labels it names near each (``ObjectMemory.head_noun_ranked``) -- the detector scores the
+        head noun alone, so among several instances the surroundings tell which one the description means."""
         if self.memory is None or not self.cfg.policy.use_memory:
             return False
-        ranked = [(v, e) for v, e in self.memory.ranked(self.state.goal_text) if e.entry_id not in self._leads_dropped]
-        ratio = self.cfg.policy.memory_nearest_ratio
+        dropped = self._leads_dropped
+        ranked = [e for _, e in self.memory.ranked(self.state.goal_text) if e.entry_id not in dropped]
         if not ranked:
-            heads = [(s, e) for s, e in self.memory.head_noun_ranked(self.state.goal_text,
-                                                                      self.cfg.policy.memory_colour_weight)
-                     if e.entry_id not in self._leads_dropped]
-            self.memory_candidates = self._description_leads(heads)[:1]
-        elif ratio is None:
-            self.memory_candidates = [ranked[0][1]]
-        else:
-            self.memory_candidates = [e for v, e in ranked if v >= ratio * ranked[0][0]]
-        if not self.memory_candidates:
+            ranked = [e for _, e in self.memory.head_noun_ranked(self.state.goal_text,
+                                                                 self.cfg.policy.memory_colour_weight)
+                      if e.entry_id not in dropped]
+        if not ranked:
             return False
-        self._memory_goal = self.memory_candidates[0]
-        if ratio is not None and self._pose is not None:
-            self._memory_goal = nearest_entry([self._pose[:2]], self.memory_candidates)
+        self._memory_goal = ranked[0]
         self._leads_taken += 1
         return True
-
-    def _description_leads(self, ranked: list[tuple[int, MemoryEntry]]) -> list[MemoryEntry]:
-        """The remembered instances of a description's head noun, best first: by how many of the labels it
-        names are near each (``ObjectMemory.head_noun_ranked``), then -- with ``policy.memory_reasoner_rank``
-        -- by the reasoner's judgement of the place, as for frontiers (its landmarks: "in the bedroom", "on
-        the bookshelf"), else by detection score. The detector scores the head noun alone, so among several
-        instances it cannot say which one the description means; the surroundings can."""
-        entries = [e for _, e in ranked]
-        p = self.cfg.policy
-        tied = sum(1 for support, _ in ranked if support == ranked[0][0])
-        if not (p.memory_reasoner_rank and p.use_reasoning and self.reasoner is not None and self._pose is not None
-                and tied > 1):  # one instance leads on the named labels: nothing to break
-            return entries
-        scores = self._place_scores(entries)
-        if scores is None:
-            return entries
-        order = sorted(range(len(ranked)), key=lambda i: (-ranked[i][0], -scores[i], entries[i].entry_id))
-        return [entries[i] for i in order]
-
-    def _place_scores(self, entries: list[MemoryEntry]) -> list[float] | None:
-        """The reasoner's score for each remembered instance's place, asked as it is asked about frontiers."""
-        x, y, _ = self._pose
-        result = self._reason_about([(e.entry_id, e.x, e.y, math.hypot(e.x - x, e.y - y)) for e in entries])
-        if result is None:
-            return None
-        scores = [float(result.frontier_scores.get(e.entry_id, 0.0)) for e in entries]
-        return scores if all(math.isfinite(v) for v in scores) else None
 
     def _reason_about(self, places: list[tuple[int, float, float, float]]) -> ReasonResult | None:
         """Ask the reasoner to rank places ``(id, x, y, distance_m)`` for the goal, each described by the
@@ -575,6 +524,47 @@ class NavigationAgent:
             self.state.degraded.pop("reasoner", None)
         return float(np.clip(max(det, result.gate), 0.0, 1.0))
 
+    # ------------------------------------------------------------------ the team
+    @property
+    def pose(self) -> tuple[float, float, float] | None:
+        """The pose of the last perceived step (world x, y, yaw)."""
+        return self._pose
+
+    @property
+    def confirmed_goal(self) -> ConfirmedGoal | None:
+        """The goal confirmed by the detector (own or adopted from a teammate), if any."""
+        return self.projector.confirmed
+
+    @property
+    def lead(self) -> MemoryEntry | None:
+        """The remembered instance of the goal this agent heads for, if any."""
+        return self._memory_goal
+
+    @property
+    def orders(self) -> AgentOrders:
+        """What the team told this agent in this step (``follow``)."""
+        return self._orders
+
+    def claims(self) -> AgentClaims:
+        """What this agent tells its team after perceiving a step (``goalvlm.team.decide``)."""
+        lead = self._memory_goal.entry_id if self._memory_goal is not None else None
+        return AgentClaims(agent_id=self.agent_id, pose=self._pose, goal=self.projector.confirmed, lead=lead,
+                           gave_up=tuple(self._abandoned_goals), exhausted=self.exhausted)
+
+    def see_team(self, trail: np.ndarray | None, close_seen: np.ndarray | None, bodies: np.ndarray | None) -> None:
+        """The team's view of this step: where every agent has stood (``trail``, grown by a body in
+        ``bodies`` where teammates map each other), and what any agent looked at from up close."""
+        self._team_trail = trail
+        self._team_close_seen = close_seen
+        self._team_bodies = bodies
+
+    def follow(self, orders: AgentOrders) -> None:
+        """The team's decision for this agent in this step: adopt a teammate's goal, hold back from a goal or
+        a remembered instance a teammate is nearer, and whether the teammates are out of frontiers too."""
+        if orders.adopt is not None and self.projector.confirmed is None:
+            self.projector.adopt(orders.adopt)
+        self._orders = orders
+
     # ------------------------------------------------------------------ phase 2
     @property
     def target(self) -> Frontier | None:
@@ -583,7 +573,7 @@ class NavigationAgent:
 
     def needs_frontier(self) -> bool:
         approach = self._approach_target()
-        if approach is not None and not self._explores_while_held(approach[0]):
+        if approach is not None:
             return False
         if self._scan_left > 0 or (approach is None and self.state.mode != Mode.EXPLORE):
             return False
@@ -629,23 +619,11 @@ class NavigationAgent:
             proposal = Proposal(self.agent_id, frontiers, 1.0 - d / (d.max() + 1e-6))
         else:
             fc = self.cfg.frontiers
-            slack = self.cfg.policy.detour_slack_m if name == "goalvlm" else None
-            tour = self.cfg.policy.tour_frontiers if name == "goalvlm" else 0
-            if tour:
-                candidates = self._tour_candidates(frontiers, tour)
-            elif slack is None:
-                candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
-            else:
-                # a detour budget: only frontiers at most `slack` farther than the nearest one compete
-                nearest_m = min(f.distance_m for f in frontiers)
-                window = [f for f in frontiers if f.distance_m <= nearest_m + slack]
-                candidates = keep_candidates(window, fc.max_candidates, keep_nearest=True)
+            candidates = keep_candidates(frontiers, fc.max_candidates, keep_nearest=fc.keep_nearest_candidate)
             if name == "random":
                 proposal = Proposal(self.agent_id, candidates, self.rng.random(len(candidates)))
-            elif tour:
-                proposal = self._tour_utilities(candidates)
             else:
-                proposal = self._goalvlm_utilities(candidates, price_distance=slack is None)
+                proposal = self._goalvlm_utilities(candidates)
             if name == "goalvlm" and self.choice_log is not None:
                 self._log_choice(frontiers, candidates, proposal)
         self._last_proposal = proposal
@@ -675,8 +653,6 @@ class NavigationAgent:
         trav = traversable_map(obstacle, self._trail(), self.cfg.planning.agent_radius_m, self.res,
                                self.controller.collision)
         trav[agent_cell] = True
-        if self._tours_marched():
-            self._last_traversable = trav
         # extract_frontiers marches the agent's distance field over the explored box only (fast)
         frontiers = self._offered(extract_frontiers(obstacle, explored, agent_cell, self.cfg.frontiers, trav, None,
                                                     self.res, max_candidates=0))
@@ -694,38 +670,7 @@ class NavigationAgent:
         other policies among the K best (``keep_candidates``)."""
         return [f for f in ranked if not self._blacklisted(f.waypoint)]
 
-    def _tours_marched(self) -> bool:
-        p = self.cfg.policy
-        return p.name == "goalvlm" and p.tour_frontiers > 0 and p.tour_paths == "geodesic"
-
-    def _tour_candidates(self, frontiers: list[Frontier], size: int) -> list[Frontier]:
-        """The K candidates by priority, then the nearest of the others, up to ``size`` in all."""
-        kept = frontiers[: min(self.cfg.frontiers.max_candidates or size, size)]  # K = 0 means every frontier
-        rest = sorted((f for f in frontiers if not any(f is k for k in kept)),
-                      key=lambda f: (f.distance_m, -f.size, f.waypoint))
-        return kept + rest[: max(size - len(kept), 0)]
-
-    def _tour_utilities(self, frontiers: list[Frontier]) -> Proposal:
-        """Utility of going to each frontier first: the best tour's expected latency from it, as
-        ``least / its own`` (1 for the best first leg)."""
-        semantic = self._goalvlm_utilities(frontiers, price_distance=False)
-        share = semantic.utilities / semantic.utilities.sum() if semantic.utilities.sum() > 0 else 0.0
-        lam = self.cfg.policy.tour_semantic_weight
-        weights = (1.0 - lam) / len(frontiers) + lam * share
-        start = np.array([f.distance_m for f in frontiers])
-        points = np.array([f.waypoint for f in frontiers], dtype=np.float64) * self.res
-        between = between_bound_m(points, start)
-        if self.cfg.policy.tour_paths == "geodesic" and self._last_traversable is not None:
-            # never below the bound (coarse blocks open passages a little wider than they are)
-            window = explored_window(self._fused[EXPLORED] > 0.5, self._agent_cell(), margin=10)
-            marched = between_geodesic_m(self._last_traversable, np.array([f.waypoint for f in frontiers]),
-                                         self.res, window)
-            between = np.where(np.isfinite(marched), np.maximum(marched, between), between)
-        latency = first_leg_latencies(start, between, weights)
-        utilities = latency.min() / np.maximum(latency, 1e-9)
-        return Proposal(self.agent_id, frontiers, utilities, semantic.reason_backend)
-
-    def _goalvlm_utilities(self, frontiers: list[Frontier], price_distance: bool = True) -> Proposal:
+    def _goalvlm_utilities(self, frontiers: list[Frontier]) -> Proposal:
         waypoints = np.array([f.waypoint for f in frontiers], dtype=np.int64)
         v_ucb = self.value_map.score_points(waypoints)
         w = self.cfg.policy.vlm_weight_complement
@@ -739,7 +684,7 @@ class NavigationAgent:
             # s_vlm is a distribution over the K candidates; scale to [0, 1] like the min-max-normalised UCB
             s = s_vlm / max(float(s_vlm.max()), 1e-9)
             utilities = (1.0 - w) * s + w * v_ucb
-        dw = self._distance_weight() if price_distance else 0.0
+        dw = self._distance_weight()
         if dw > 0:
             d = np.array([f.distance_m for f in frontiers])
             scale = self.cfg.policy.distance_scale_m
@@ -780,13 +725,13 @@ class NavigationAgent:
         current = self._target
         if frontier is not None and current is not None and self._last_proposal is not None:
             for f, u in zip(self._last_proposal.frontiers, self._last_proposal.utilities, strict=True):
-                if _close(f, current, 10) and float(u) >= utility - self.cfg.policy.switch_margin:
+                if same_frontier(f, current) and float(u) >= utility - self.cfg.policy.switch_margin:
                     frontier, utility = f, float(u)
                     break
-        if frontier is not None and (current is None or not _close(frontier, current, 10)):
+        if frontier is not None and (current is None or not same_frontier(frontier, current)):
             self.controller.reset(clear_collisions=False)
             self.planner.reset()
-        if current is None or frontier is None or not _close(frontier, current, 10):
+        if current is None or frontier is None or not same_frontier(frontier, current):
             self._arrival_steps = 0
         self._target = frontier
         self._target_utility = utility
@@ -811,7 +756,6 @@ class NavigationAgent:
         visited = self._trail()
         rc = self._agent_rc()
         self.controller.update(rc, self._pose[2])
-        self._steered = False
         approach = self._approach_target()
         if approach is not None and (approach[0] == "detector" or self._scan_left == 0):
             # a remembered instance waits for the look-around: turning is free in path length and often
@@ -828,40 +772,11 @@ class NavigationAgent:
         if action in (Action.TURN_LEFT, Action.TURN_RIGHT):
             glance = self._glance(rc)
             if glance is not None:
-                action, self._steered = glance, False
+                action = glance
         self.state.last_action = action
         if action == Action.STOP:
             self.state.mode = Mode.STOP
         return action
-
-    def wait_a_step(self, why: str = "waiting for a teammate to turn") -> Action:
-        """A 10-degree turn in place of the step forward ``act`` chose (the team holds this agent back), to
-        alternating sides so waits do not add up to a turn; the controller is told, so the step forward it
-        expected is not taken for a bump."""
-        self._waits += 1
-        self._wait_side = -self._wait_side
-        action = Action.TURN_LEFT_S if self._wait_side > 0 else Action.TURN_RIGHT_S
-        self.state.last_action = action
-        self.state.why = f"{why}: {self.state.why}"
-        return self.controller.record_turn(action, self._agent_rc(), self._pose[2])
-
-    def step_along(self, min_progress: float) -> bool:
-        """Take the step forward now instead of this step's heading correction, when a straight step still
-        brings the agent at least ``min_progress`` of a step nearer its goal on the plan's distance field
-        (``CoordinationConfig.step_with_teammates``: the team calls it while a teammate steps forward anyway).
-        True when the action became FORWARD."""
-        action = self.state.last_action
-        if not self._steered or action is None or not action.is_turn \
-                or not self.controller.status.reason.startswith("bearing"):
-            return False
-        step_cells = self.cfg.planning.forward_step_m / self.res
-        rc, heading = self._agent_rc(), self._pose[2]
-        gain = self.planner.step_progress(rc, heading, step_cells)
-        if gain is None or gain < min_progress * step_cells:
-            return False
-        self.state.last_action = self.controller.record_forward(rc, heading)
-        self.state.why = "stepping with a teammate: " + self.state.why
-        return True
 
     def _glance(self, rc: tuple[float, float]) -> Action | None:
         """Instead of a 30-degree turn, look again at a detection of the goal that is not confirmed yet: a
@@ -917,12 +832,7 @@ class NavigationAgent:
             self.state.goal_source = source
             self.state.goal_world = self._memory_goal.xy if memory else self._inspect
             arrival = self.cfg.policy.memory_arrival_radius_m if memory else self.cfg.policy.inspect_radius_m
-            if memory and self.hold_memory and near > arrival:
-                if self._explores_while_held(source):
-                    action = self._explore(obstacle, visited, rc)
-                    self.state.why = "a teammate is nearer the remembered goal: exploring in step with it; " \
-                                     + self.state.why
-                    return action
+            if memory and self._orders.hold_memory and near > arrival:
                 self.state.why = f"a teammate is nearer the remembered goal ({near:.2f} m from here): looking around"
                 return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
             if near <= arrival:
@@ -944,7 +854,7 @@ class NavigationAgent:
                 return self._look_for_anchors(obstacle, visited, rc)
             self.state.why = f"blocked {near:.2f} m from the confirmed goal: STOP"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=True)
-        if source == "detector" and self.hold_approach:
+        if source == "detector" and self._orders.hold_approach:
             self.state.why = f"a teammate is nearer the confirmed goal ({near:.2f} m from here): looking around"
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         # plan to free cells within the stop radius of the goal; cells of the object itself are obstacles
@@ -979,7 +889,6 @@ class NavigationAgent:
             self._drop_lead(source, rejected=False)
             self.state.mode = Mode.EXPLORE
             return self._explore(obstacle, visited, rc)
-        self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
 
     def _anchors_missing(self) -> bool:
@@ -1023,11 +932,6 @@ class NavigationAgent:
         self._anchor_look_steps = 0
         self._approach_best, self._approach_stall = math.inf, 0
 
-    def _explores_while_held(self, source: str) -> bool:
-        """Held back from a remembered instance a teammate is nearer (``single_memory_approacher``), the agent
-        explores instead of looking around when ``CoordinationConfig.held_explore_in_step`` is on."""
-        return source == "memory" and self.hold_memory and self.cfg.coordination.held_explore_in_step
-
     def _stop_radius(self) -> float:
         """How close to a confirmed goal is close enough: wider while the agent has hardly walked yet
         (``PlanningConfig.early_stop_*``)."""
@@ -1065,8 +969,6 @@ class NavigationAgent:
             if rejected:
                 self.memory.mark_rejected(self._memory_goal)
                 self.state.memory_rejections += 1
-                if self._goal_head is not None and not self.cfg.policy.description_rejections_persist:
-                    self._rejected_for_description.append(self._memory_goal.entry_id)
             self._leads_dropped.add(self._memory_goal.entry_id)
             self._memory_goal = None
             if self._leads_taken < self.cfg.policy.memory_max_leads:
@@ -1087,7 +989,7 @@ class NavigationAgent:
                 self._no_frontier_steps = 0
             elif self._no_frontier_steps > self.cfg.policy.give_up_no_frontier_steps:
                 self.exhausted = True
-                if self.team_exhausted():
+                if self._orders.teammates_exhausted:
                     self.state.why = "no frontier left and no goal for the whole team: STOP (give up)"
                     return Action.STOP
             self.state.why = "no frontier: scanning"
@@ -1105,7 +1007,6 @@ class NavigationAgent:
             return self.controller.act(rc, self._pose[2], self._agent_cell(), at_goal=False)
         self.state.why = (f"explore frontier {target.frontier_id} (U={self._target_utility:.2f}, "
                           f"path {plan.distance_m:.1f} m)")
-        self._steered = True
         return self.controller.act(rc, self._pose[2], plan.short_term_goal, at_goal=False)
 
     # ------------------------------------------------------------------ helpers
@@ -1126,10 +1027,6 @@ class NavigationAgent:
         near_bump = dilate_mask(self.controller.collision, _BUMP_KERNEL)
         return (grown & ~near_bump) | trail
 
-    def team_exhausted(self) -> bool:
-        """Overridden by ``Team`` (every agent exhausted); alone, this agent's own verdict."""
-        return self.exhausted
-
     def _blacklisted(self, cell: tuple[int, int]) -> bool:
         r = self.cfg.policy.blacklist_radius_m / self.res
         return any(math.hypot(cell[0] - b[0], cell[1] - b[1]) <= r for b in self._blacklist)
@@ -1147,176 +1044,10 @@ class NavigationAgent:
         return bool((patch < 0.5).any())
 
 
-class Team:
-    """N agents on the in-process fast path: shared object memory, max-fused map, frontier allocation.
-
-    The distributed runtime does the same with the fusion broker in the middle; this is the evaluator's.
-    """
-
-    def __init__(self, agents: list[NavigationAgent], allocation: str = "greedy") -> None:
-        if not agents:
-            raise ValueError("a team needs at least one agent")
-        self.agents = agents
-        self.allocation = allocation
-        self.fused: np.ndarray | None = None
-        self._body_kernel = body_kernel(agents[0].cfg)
-        for a in agents:
-            a.team_exhausted = self._all_exhausted  # one agent out of frontiers does not end the team's search
-
-    def _all_exhausted(self) -> bool:
-        return all(a.exhausted for a in self.agents)
-
-    def start_subtask(self, goal_text: str) -> None:
-        for a in self.agents:
-            a.start_subtask(goal_text)
-        if self.agents[0].cfg.policy.memory_nearest_ratio is not None and len(self.agents) > 1:
-            # one lead for the team: the plausible remembered instance nearest to any agent (with
-            # single_memory_approacher, that agent walks there and the others look around)
-            seekers = [a for a in self.agents if a.memory_candidates and a._pose is not None]
-            if seekers:
-                entry = nearest_entry([a._pose[:2] for a in seekers], seekers[0].memory_candidates)
-                for a in seekers:
-                    a._memory_goal = entry
-
-    def step(self, observations: list[AgentObservation]) -> list[Action]:
-        if len(observations) != len(self.agents):
-            raise ValueError(f"{len(observations)} observations for {len(self.agents)} agents")
-        for agent, obs in zip(self.agents, observations, strict=True):
-            agent.perceive(obs)
-        self.fused = fuse_maps([a.map.grid for a in self.agents]) if len(self.agents) > 1 else self.agents[0].map.grid
-        close = np.logical_or.reduce([a.close_seen for a in self.agents])
-        trail = np.logical_or.reduce([a.trail for a in self.agents])
-        bodies = None
-        if len(self.agents) > 1:
-            # agents see each other and map each other's bodies as obstacles; nothing static can stand within
-            # an agent radius of where an agent's centre has been, so those cells are cleared (here, and in
-            # each agent's goal wall check of the next step)
-            bodies = dilate_mask(trail, self._body_kernel)
-            self.fused = self.fused.copy()
-            self.fused[OBSTACLE][bodies] = 0.0
-        for a in self.agents:
-            a._team_close_seen = close
-            a._team_trail = trail
-            a._team_bodies = bodies
-        # a goal confirmed by one agent is known to all (shared fused map and memory)
-        self._share_goal()
-        self._choose_approacher()  # before allocation: an agent held back from a memory lead may explore
-        needing = [a for a in self.agents if a.needs_frontier()]
-        if needing:
-            self._allocate(needing)
-        actions = [a.act(self.fused) for a in self.agents]
-        if self.agents[0].cfg.coordination.held_explore_in_step:
-            actions = self._held_in_step(actions)
-        if len(self.agents) > 1 and self.agents[0].cfg.coordination.move_together_max_wait > 0:
-            actions = self._move_together(actions)
-        step_with = self.agents[0].cfg.coordination.step_with_teammates
-        if len(self.agents) > 1 and step_with is not None and Action.FORWARD in actions:
-            # the team's path counts each step some agent moves once: a teammate's step forward makes this
-            # agent's free, so a correction turn that can wait does (it is made on a later step)
-            actions = [Action.FORWARD if act.is_turn and agent.step_along(step_with) else act
-                       for agent, act in zip(self.agents, actions, strict=True)]
-        return actions
-
-    def _held_in_step(self, actions: list[Action]) -> list[Action]:
-        """An agent exploring while held back from a memory lead steps forward only when a teammate that is
-        not held steps forward too (the team's path counts that step once): otherwise it waits with a small
-        turn. Its exploration is free in path length, and covers ground in case the lead is wrong."""
-        free_steps = any(act == Action.FORWARD and not a.hold_memory for a, act in zip(self.agents, actions,
-                                                                                        strict=True))
-        out = []
-        for agent, action in zip(self.agents, actions, strict=True):
-            held = agent.hold_memory and agent._memory_goal is not None  # not if freed on this very step
-            if action == Action.FORWARD and held and agent.state.mode == Mode.EXPLORE and not free_steps:
-                action = agent.wait_a_step("waiting for the walking teammate's step forward")
-            out.append(action)
-        return out
-
-    def _move_together(self, actions: list[Action]) -> list[Action]:
-        """Hold back exploring agents' steps forward by a small turn while an exploring teammate turns (see
-        ``CoordinationConfig.move_together_max_wait``); an approach is never held back."""
-        exploring = [a.state.mode == Mode.EXPLORE and a.projector.confirmed is None and a._memory_goal is None
-                     for a in self.agents]
-        small = self.agents[0].cfg.coordination.move_together_small_turns_only
-        turns = (Action.TURN_LEFT_S, Action.TURN_RIGHT_S) if small else [a for a in Action if a.is_turn]
-        turning = any(e and act in turns for e, act in zip(exploring, actions, strict=True))
-        limit = self.agents[0].cfg.coordination.move_together_max_wait
-        out = []
-        for agent, explores, action in zip(self.agents, exploring, actions, strict=True):
-            if turning and explores and action == Action.FORWARD and agent._waits < limit:
-                action = agent.wait_a_step()
-            elif action == Action.FORWARD:
-                agent._waits = 0
-            out.append(action)
-        return out
-
-    def _choose_approacher(self) -> None:
-        """Of the agents holding a confirmed goal, only the nearest walks to it; the others look around. The
-        same, when ``single_memory_approacher`` is on, for each remembered instance several agents head for."""
-        coordination = self.agents[0].cfg.coordination
-        claims = {}
-        leads: dict[int, dict[int, float]] = {}  # memory entry id -> agent id -> distance (m)
-        for a in self.agents:
-            a.hold_approach = False
-            a.hold_memory = False
-            if a._pose is None:
-                continue
-            if a.projector.confirmed is not None:
-                claims[a.agent_id] = goal_distance_cells(a._agent_rc(), a.projector.confirmed.cells)
-            elif coordination.single_memory_approacher and a._memory_goal is not None and not a._memory_goal.rejected:
-                entry = a._memory_goal
-                away = math.hypot(entry.x - a._pose[0], entry.y - a._pose[1])
-                leads.setdefault(entry.entry_id, {})[a.agent_id] = away
-        lead = approacher(claims)
-        if coordination.single_approacher and lead is not None:
-            for a in self.agents:
-                a.hold_approach = a.agent_id in claims and a.agent_id != lead
-        walkers = {approacher(holders) for holders in leads.values()}
-        for a in self.agents:
-            a.hold_memory = any(a.agent_id in holders for holders in leads.values()) and a.agent_id not in walkers
-
-    def _share_goal(self) -> None:
-        confirmed = [a.projector.confirmed for a in self.agents if a.projector.confirmed is not None]
-        if not confirmed:
-            return
-        best = max(confirmed, key=lambda g: g.score)
-        for a in self.agents:
-            if a.projector.confirmed is None and not a.gave_up_on(best):
-                a.projector.adopt(best)  # the team shares one confirmed goal
-
-    def _allocate(self, needing: list[NavigationAgent]) -> None:
-        proposals = [a.propose(self.fused) for a in needing]
-        held = [a.target for a in self.agents if a not in needing and a.target is not None]
-        cfg = needing[0].cfg
-        picks = allocate_team(proposals, held, self.allocation, cfg.coordination.neighbour_radius_m / needing[0].res)
-        for agent, (frontier, utility) in zip(needing, picks, strict=True):
-            agent.assign(frontier, utility)
-
-
 def body_kernel(cfg: GoalVLMConfig) -> np.ndarray:
     """The disc an agent's body covers around its centre cell, with 2 cells to spare for mapping noise."""
     radius = int(math.ceil(cfg.planning.agent_radius_m / cfg.mapping.resolution_m)) + 2
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-
-
-def goal_distance_cells(agent_rc: tuple[float, float], cells: tuple[np.ndarray, np.ndarray]) -> float:
-    """Straight-line distance (cells) from a continuous ``(row, col)`` to the nearest of a goal's cells."""
-    rows, cols = (np.asarray(v) for v in cells)
-    if rows.size == 0:
-        return math.inf
-    return float(np.min(np.hypot(rows + 0.5 - agent_rc[0], cols + 0.5 - agent_rc[1])))
-
-
-def nearest_entry(positions: list, entries: list[MemoryEntry]) -> MemoryEntry:
-    """The entry nearest (straight line) to any of the world ``(x, y)`` positions; ties: the earlier entry."""
-    if not entries:
-        raise ValueError("no entries to choose from")
-    return min(entries, key=lambda e: min(math.hypot(e.x - p[0], e.y - p[1]) for p in positions))
-
-
-def approacher(claims: dict[int, float]) -> int | None:
-    """Who walks to the team's confirmed goal: the agent nearest its goal cells (lowest id on ties)."""
-    finite = [(d, aid) for aid, d in claims.items() if math.isfinite(d)]
-    return min(finite)[1] if finite else None
 
 
 def _competes(prompt: str, noun: str) -> bool:
@@ -1367,52 +1098,3 @@ def _mask_overlap_of_smaller(a: np.ndarray, b: np.ndarray) -> float:
         return 0.0
     smaller = min(np.count_nonzero(a), np.count_nonzero(b))
     return np.count_nonzero(a & b) / smaller if smaller else 0.0
-
-
-def allocate_team(
-    proposals: list[Proposal],
-    held: list[Frontier],
-    allocation: str = "greedy",
-    neighbour_radius_cells: float = 30.0,
-    same_frontier_cells: float = 10.0,
-) -> list[tuple[Frontier | None, float]]:
-    """Frontier allocation for the agents that asked for one (in agent order), given the frontiers other
-    agents already hold. Shared by the in-process ``Team`` and the fusion broker.
-
-    The candidate set is the union of the proposals, de-duplicated by waypoint proximity; frontiers near a
-    held one are taken. Utilities of an agent for candidates it did not propose are -1 (usable only as a
-    spare). ``allocation`` is ``greedy`` (the paper's sequential greedy), ``optimal`` (Hungarian) or
-    ``none`` (each agent takes its own best). An agent left without a pick takes its own best proposal.
-    """
-    union: list[Frontier] = []
-    for p in proposals:
-        for f in p.frontiers:
-            if not any(_close(f, g, same_frontier_cells) for g in union):
-                union.append(f)
-    free = [f for f in union if not any(_close(f, h, neighbour_radius_cells) for h in held)] or union
-    if not free:
-        return [(None, 0.0) for _ in proposals]
-    util = np.full((len(proposals), len(free)), -1.0)
-    for i, p in enumerate(proposals):
-        for f, u in zip(p.frontiers, p.utilities, strict=True):
-            for j, g in enumerate(free):
-                if _close(f, g, same_frontier_cells):
-                    util[i, j] = max(util[i, j], float(u))
-    cells = np.array([f.waypoint for f in free], dtype=np.float64)
-    method = allocation if len(proposals) > 1 else "none"
-    picks = allocate(method, util, cells, neighbour_radius_cells)
-    out: list[tuple[Frontier | None, float]] = []
-    for p, j, row in zip(proposals, picks, util, strict=True):
-        if j is None or j < 0 or row[j] < 0:
-            if p.frontiers:
-                k = int(np.argmax(p.utilities))
-                out.append((p.frontiers[k], float(p.utilities[k])))
-            else:
-                out.append((None, 0.0))
-        else:
-            out.append((free[j], float(row[j])))
-    return out
-
-
-def _close(a: Frontier, b: Frontier, radius_cells: float) -> bool:
-    return math.hypot(a.waypoint[0] - b.waypoint[0], a.waypoint[1] - b.waypoint[1]) <= radius_cells

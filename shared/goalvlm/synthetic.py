@@ -1,4 +1,4 @@
-"""Analytic RGB-D scenes for tests, benchmarks and the interim demo: a floor plane plus axis-aligned boxes,
+"""Analytic RGB-D scenes for tests, benchmarks and ``goalvlm demo --synthetic``: a floor plane plus axis-aligned boxes,
 rendered by exact ray/plane math in numpy (no meshes, no simulator).
 
 Depth follows the project convention (``geometry``): it is the optical-frame ``z`` of the hit, so a pixel ray

@@ -1,8 +1,9 @@
-"""``goalvlm demo --out DIR``: the interim demo (until the simulator lands).
+"""``goalvlm demo --synthetic --out DIR``: the mapping pipeline alone, without the simulator or any model.
 
-A scripted agent walks a synthetic two-room house (analytic floor + box walls and furniture, rendered by ray/plane
-math in ``goalvlm.synthetic``) with the paper's discrete actions. Every step's 160 x 120 depth frame goes through
-the mapper, the value map and the GoalProjector; the goal (a "refrigerator") is confirmed after two consistent
+It uses no renderer, detector or text encoder, so a failure here is in mapping or goal projection. A scripted
+agent walks a synthetic two-room house (analytic floor + box walls and furniture, rendered by ray/plane math in
+``goalvlm.synthetic``) with the paper's discrete actions. Every step's 160 x 120 depth frame goes through the
+mapper, the value map and the GoalProjector; the goal (a "refrigerator") is confirmed after two consistent
 detections. Writes the maps as PNGs and a ``summary.json`` to ``--out``.
 """
 

@@ -1,4 +1,4 @@
-"""Embedded world: frames per second of the Embree renderer (issue floors: 160 x 120 >= 150, 360 x 640 >= 15
+"""Embedded world: frames per second of the Embree renderer (targets: 160 x 120 >= 150, 360 x 640 >= 15
 on one core; ``render_*_fps`` from the process's CPU time, ``render_*_wall_fps`` from the wall clock),
 world step and episode generation times.
 

@@ -14,8 +14,9 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
+from goalvlm.config import Allocation, DetectorBackend, PolicyName, ReasonerBackend
 from goalvlm.evaluation.environment import current_environment, environment_id, run_environment_ids
 from goalvlm.evaluation.store import RunStore
 
@@ -31,12 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, default=2)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", required=True)
-    p.add_argument("--policy", default="goalvlm", choices=["goalvlm", "nearest-frontier", "random"])
+    p.add_argument("--policy", default="goalvlm", choices=get_args(PolicyName))
     p.add_argument("--no-reasoning", action="store_true", help="ablation: frontier utility from the value map only")
     p.add_argument("--no-memory", action="store_true", help="ablation: no object memory across subtasks")
-    p.add_argument("--allocation", default="greedy", choices=["greedy", "optimal", "none"])
-    p.add_argument("--detector", default="sim", help="detector backend: sim | sam3 | http")
-    p.add_argument("--reasoner", default="prior", help="reasoner backend: prior | openai | transformers | http")
+    p.add_argument("--allocation", default="greedy", choices=get_args(Allocation))
+    p.add_argument("--detector", default="sim", choices=get_args(DetectorBackend), help="detector backend")
+    p.add_argument("--reasoner", default="prior", choices=get_args(ReasonerBackend), help="reasoner backend")
     p.add_argument("--config", default=None, help="YAML config file (environment overrides it)")
     p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: config, 500)")
     p.add_argument("--max-subtasks", type=int, default=None,
@@ -120,10 +121,11 @@ def run_revision(records: list[dict[str, Any]]) -> str:
 
 
 def evaluate(args: argparse.Namespace) -> int:
-    from goalvlm.evaluation.runner import episode_id_for
+    from goalvlm.evaluation.runner import config_for, episode_id_for
 
-    store = RunStore(args.out)
     options = run_options(args)
+    config_for(options)  # the file and the GOALVLM_ environment: refused here, before any worker starts
+    store = RunStore(args.out)
     store.check_config(options)
     indices = list(range(args.first, args.first + args.episodes))
     todo = [i for i in indices if not store.is_done(episode_id_for(options, i))]

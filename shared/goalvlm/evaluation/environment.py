@@ -4,8 +4,9 @@ A GOAT chain is chaotic (each subtask starts where the last one left the team), 
 a library's floating point becomes a different run. Every episode of an eval run therefore carries the
 environment it ran in and its fingerprint, the run's report names the environment (and says when a resumed
 folder mixes several), and ``goalvlm eval compare`` says when it is asked to compare runs made in different
-environments: their gap then holds the environment's share too. What was measured to matter: the renderer's
-Embree build; numpy, scipy, OpenCV, torch and the text encoder's stack did not (docs/results.md, session 23).
+environments: their gap then holds the environment's share too. What matters in practice is the renderer's
+Embree build, which picks its kernels by the CPU's instruction set; the versions and SIMD levels of numpy,
+scipy, OpenCV, torch and the text encoder's stack do not change a run (docs/results.md).
 """
 
 from __future__ import annotations

@@ -21,7 +21,8 @@ from goalvlm.actions import Action
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
 from goalvlm.metrics import BUDGET_EXHAUSTED, STOP_CALLED, EpisodeResult, score_subtask
-from goalvlm.policy import AgentObservation, NavigationAgent, Team
+from goalvlm.policy import AgentObservation, NavigationAgent
+from goalvlm.team import Team
 
 # a target "in view" for SearchPhases: a patch of about 6 x 6 pixels of the 160-pixel-wide processed frame
 SIGHT_MIN_PIXELS = 40
@@ -76,9 +77,9 @@ def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
     memory = ObjectMemory(get_text_encoder(), match_threshold=cfg.policy.memory_match_threshold,
                           relation_radius_m=cfg.policy.memory_relation_radius_m)
     frame = MapFrame.from_config(cfg.mapping)
-    agents = [NavigationAgent(cfg, i, detector=detector, reasoner=reasoner, memory=memory, frame=frame, seed=seed)
-              for i in range(num_agents)]
-    return Team(agents, allocation=cfg.coordination.allocation)
+    agents = [NavigationAgent(cfg, i, detector=detector, reasoner=reasoner, memory=memory.replica(), frame=frame,
+                              seed=seed) for i in range(num_agents)]
+    return Team(agents, memory=memory, allocation=cfg.coordination.allocation)
 
 
 def build_world(cfg: GoalVLMConfig, episode, scene=None):

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from goalvlm.allocation import Proposal
 from goalvlm.frontiers import Frontier
 from goalvlm.geometry import MapFrame
 from goalvlm.goal_projector import ConfirmedGoal
@@ -28,7 +29,7 @@ from goalvlm.messages import (
     Pose2D,
     SharedGoal,
 )
-from goalvlm.policy import Proposal, goal_distance_cells
+from goalvlm.team import goal_distance_cells
 
 BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
 

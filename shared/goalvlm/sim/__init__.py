@@ -1,5 +1,5 @@
 """The embedded default world: procedural houses (``house``), the scene contract (``scene``), rendering,
-multi-agent dynamics, navigable grid and episodes (see issue 4)."""
+multi-agent dynamics, navigable grid and GOAT-style episodes."""
 
 from goalvlm.sim.scene import Door, ObjectInstance, Room, Scene, Window, make_box_room_scene
 
