@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from goalvlm.bus import (
     key_all_agents,
@@ -241,3 +242,49 @@ def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path)
         assert len(run.rows()) == 2
     finally:
         run.close()
+
+
+PARITY_BUDGET = 40
+
+
+def test_the_distributed_team_plays_the_episode_the_evaluator_plays(model_servers, tmp_path, monkeypatch):
+    """The same 2-agent episode in process (``goalvlm eval``'s path) and through the real processes over
+    Zenoh: the same poses at every step and the same subtask results, with the team memory on."""
+    import dataclasses
+
+    from goalvlm.config import GoalVLMConfig
+    from goalvlm.evaluation.runner import EpisodeTrace, run_episode
+    from goalvlm.runtime.episodes import load_episode
+
+    env = dict(RUN_ENV, GOALVLM_POLICY__STEP_BUDGET=str(PARITY_BUDGET))
+    del env["GOALVLM_POLICY__USE_MEMORY"], env["GOALVLM_POLICY__START_SCAN_TURNS"]
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    cfg = GoalVLMConfig()
+    loaded = load_episode("val", 1, 2, None, "small")
+    episode = dataclasses.replace(loaded.episode, tasks=list(loaded.episode.tasks)[:2])
+    trace = EpisodeTrace()
+    result, _ = run_episode(episode, cfg, trace=trace, scene=loaded.scene)
+
+    run = Run("parity", tmp_path, model_servers)
+    for key in ("GOALVLM_POLICY__USE_MEMORY", "GOALVLM_POLICY__START_SCAN_TURNS"):
+        run.station.env.pop(key)
+    run.station.env.update(env)
+    try:
+        run.start_bus()
+        run.wait_mission(run.start_mission(), timeout_s=220.0)
+        agents = [run.diag("agent", i) for i in (0, 1)]
+        rows, steps = run.rows(), run.step_log()
+    finally:
+        run.close()
+    assert all(a["fusion_timeouts"] == 0 and a["solo_orders"] == 0 for a in agents), agents
+    assert all(a["memory_syncs"] == a["steps"] for a in agents), agents
+    distributed = [[tuple(s["poses"][str(i)][:2]) for s in steps] for i in (0, 1)]
+    in_process = [[tuple(p) for p in t[1:]] for t in trace.trajectories]
+    for i in (0, 1):
+        n = min(len(distributed[i]), len(in_process[i]))
+        assert n > 20
+        np.testing.assert_allclose(np.array(distributed[i][:n]), np.array(in_process[i][:n]), atol=1e-6,
+                                   err_msg=f"agent {i}")
+    assert [(r["success"], int(r["steps"])) for r in rows] == [
+        (str(s.success), s.steps) for s in result.subtasks]

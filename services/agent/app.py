@@ -1,13 +1,17 @@
 """One robot's agent: the library policy (``policy.NavigationAgent``) on the bus, detector and reasoner
-over HTTP.
+over HTTP -- one agent of the very team ``goalvlm eval`` measures, with the fusion broker doing the team's
+half of each step.
 
-Per observation (``agent/<id>/obs``), the three phases of the in-process ``Team`` step:
+Per observation (``agent/<id>/obs``):
 
 1. ``perceive``; publish the map update (only the window that changed since the last update, the whole
-   map first and whenever a fusion broker appears, so a restarted broker resynchronises);
-2. the fused view: in lockstep (``fusion_sync``) wait for the broker's fused map of this very step (every
-   contributor's update of this step is in it -- exactly the Team's fused map); otherwise, or when the
-   broker is gone or late, the max of the own map and the last fused map;
+   map first and whenever a fusion broker appears, so a restarted broker resynchronises) with the team
+   channels (cells seen from up close, the trail), the agent's claims (pose, confirmed goal, memory lead,
+   goals given up, out of frontiers) and what it changed in its replica of the team memory;
+2. in lockstep (``fusion_sync``) wait for the broker's fused map of this very step: the fused map, the
+   team memory and the team's decision (``team.decide``) -- what the in-process ``Team`` computes. When the
+   broker is gone or late the agent goes on alone: the max of its own map and the last fused map, its own
+   memory, no teammate's goal;
 3. every step a frontier request (empty when none is needed); when one is needed wait for the broker's
    assignment, or -- broker gone or silent -- choose alone with the same ``allocate_team``, holding out the
    frontiers the other live agents last said they were heading to; then ``act`` and publish the state and
@@ -15,7 +19,7 @@ Per observation (``agent/<id>/obs``), the three phases of the in-process ``Team`
 
 The agent id comes from ``GOALVLM_RUNTIME_AGENT_ID`` or is claimed (the lowest free id among live agents),
 so identical replicas need no per-replica configuration. A new episode id in the task starts a fresh
-policy (a new house); a new subtask of the same episode keeps the maps.
+policy (a new house); a new subtask of the same episode keeps the maps and the memory.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import time
 from typing import Any
 
 import numpy as np
-from goalvlm.allocation import Proposal, allocate_team
+from goalvlm.allocation import SAME_FRONTIER_CELLS, Proposal, allocate_team
 from goalvlm.bus import (
     AliveChange,
     Node,
@@ -43,21 +47,39 @@ from goalvlm.bus import (
 )
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
-from goalvlm.messages import AgentState, Assignment, Command, Event, FusedMap, Observation, Task
-from goalvlm.policy import AgentObservation, NavigationAgent
+from goalvlm.mapping import OBSTACLE
+from goalvlm.memory import MemoryOp
+from goalvlm.messages import (
+    MAX_MEMORY_CHANGES,
+    MAX_MEMORY_ENTRIES,
+    AgentState,
+    Assignment,
+    Command,
+    DropReason,
+    Event,
+    FusedMap,
+    Observation,
+    Task,
+)
+from goalvlm.planning import dilate_mask
+from goalvlm.policy import AgentObservation, NavigationAgent, body_kernel
 from goalvlm.runtime.exchange import (
-    confirmed_goal,
+    agent_orders,
     held_frontiers,
     map_update,
     match_assignment,
+    memory_change,
+    memory_entries,
+    memory_records,
     shared_goal,
-    team_goal,
-    teammate_claims,
+    split_team_channels,
+    team_claims,
     utilities_message,
     waypoint_cell,
+    with_team_channels,
 )
 from goalvlm.runtime.settings import RuntimeSettings
-from goalvlm.team import approacher, goal_distance_cells
+from goalvlm.team import AgentOrders
 
 from services.common.bus_service import configure_logging, mark_ready, open_node, serve_diag, stop_on_signals
 
@@ -71,6 +93,7 @@ class AgentService:
         self.detector, self.reasoner, self.memory_factory = detector, reasoner, memory_factory
         self.frame = MapFrame.from_config(cfg.mapping)
         self.res = self.frame.resolution_m
+        self.body = body_kernel(cfg)
         self.cond = threading.Condition()
         self.fused: FusedMap | None = None
         self.assignments: list[tuple[int, Assignment]] = []  # (arrival number, message), the latest few
@@ -81,9 +104,11 @@ class AgentService:
         self.fusion_alive = False
         self.resync = True
         self.policy: NavigationAgent | None = None
-        # where teammates have stood in this episode (the fusion's poses, step by step): with this agent's own
-        # trail, the team trail Team keeps in process, for the planner's visited cells and the goal wall check
+        # where teammates have stood in this episode (the fusion's poses, step by step): the team trail while
+        # the broker's fused trail is missing
         self.teammate_trail = np.zeros(self.frame.shape, bool)
+        # what this agent changed in its memory replica and the team memory has not folded yet: (seq, op)
+        self.unfolded: list[tuple[int, MemoryOp]] = []
         self.task: Task | None = None
         self.episode_first_seq = 0
         self.last_sent: np.ndarray | None = None
@@ -92,6 +117,7 @@ class AgentService:
         self.degraded: set[str] = set()
         self.stats = {"steps": 0, "fusion_timeouts": 0, "broker_allocations": 0, "solo_allocations": 0,
                       "assignment_timeouts": 0, "map_bytes": 0, "last_map_bytes": 0, "adopted_goals": 0,
+                      "team_orders": 0, "solo_orders": 0, "memory_syncs": 0,
                       "degraded_steps": {}}  # component -> steps it was degraded (detector, reasoner)
         self.obs_box = None
 
@@ -117,6 +143,9 @@ class AgentService:
                     "degraded_steps": dict(self.stats["degraded_steps"])}
 
     def _on_fused(self, msg: FusedMap, key: str) -> None:
+        if msg.channels.shape[1:] != self.frame.shape:
+            self.node.drops.count(key, DropReason.INVALID, f"fused map {msg.channels.shape} for {self.frame.shape}")
+            return
         with self.cond:
             self.fused = msg
             self.cond.notify_all()
@@ -167,8 +196,10 @@ class AgentService:
         if self.policy is None or self.task is None or task.episode_id != self.task.episode_id:
             memory = self.memory_factory() if self.memory_factory is not None else None
             self.policy = NavigationAgent(self.cfg, self.agent_id, detector=self.detector, reasoner=self.reasoner,
-                                          memory=memory, frame=self.frame, seed=self.cfg.sim.seed)
+                                          memory=None if memory is None else memory.replica(), frame=self.frame,
+                                          seed=self.cfg.sim.seed)
             self.last_sent = None
+            self.unfolded = []
             self.teammate_trail = np.zeros(self.frame.shape, bool)
             self.episode_first_seq = self.last_seq + 1 if self.stats["steps"] else 0
         self.policy.start_subtask(task.goal_text)
@@ -177,7 +208,7 @@ class AgentService:
         self._publish_state(self.last_seq)
 
     # ------------------------------------------------------------------ step
-    def _fused_view(self, seq: int, own: np.ndarray) -> np.ndarray:
+    def _wait_for_fusion(self, seq: int) -> None:
         deadline = time.monotonic() + self.rt.fusion_wait_s
         with self.cond:
             if self.rt.fusion_sync:
@@ -185,69 +216,79 @@ class AgentService:
                     self.cond.wait(timeout=0.05)
                 if self.fusion_alive and not self._fused_of(seq):
                     self.stats["fusion_timeouts"] += 1
-            fused = self.fused
-        if fused is None or not fused.contributor_seqs or fused.channels.shape != own.shape:
-            return own
-        if min(fused.contributor_seqs.values()) < self.episode_first_seq:
-            return own  # still (partly) the previous house
-        channels = fused.channels.astype(own.dtype, copy=False)
-        if self._fused_of(seq):
-            return channels  # this step's fusion of every contributor, the own update included
-        return np.maximum(own, channels)
-
-    def _task_key(self) -> str:
-        return "" if self.task is None else f"{self.task.episode_id}/{self.task.index}"
-
-    def _step_fusion(self, seq: int) -> FusedMap | None:
-        """This step's complete fusion, or None: goals are shared only through it, so every run of a seeded
-        mission does the same."""
-        with self.cond:
-            return self.fused if self._fused_of(seq) else None
-
-    def _follow_teammates(self, fused: FusedMap | None) -> None:
-        """Mark the cells teammates stand on in this step's fusion into the team trail (``Team`` does the
-        same from its agents' trails)."""
-        p = self.policy
-        if fused is not None:
-            for agent, (x, y, _) in fused.agent_poses.items():
-                r, c = self.frame.world_to_cell(x, y)
-                if agent != self.agent_id and self.frame.in_bounds(r, c):
-                    self.teammate_trail[int(r), int(c)] = True
-        p._team_trail = p.trail | self.teammate_trail
-
-    def _adopt_team_goal(self, fused: FusedMap | None, task: str) -> None:
-        """Take the best goal a teammate confirmed in this step when this agent has none (``Team``'s goal
-        sharing)."""
-        p = self.policy
-        if fused is None or p.projector.confirmed is not None:
-            return
-        goal = team_goal(fused.goals, task, exclude=self.agent_id)
-        if goal is None:
-            return
-        goal = confirmed_goal(goal, self.frame)
-        if not p.gave_up_on(goal):
-            p.projector.adopt(goal)
-            self.stats["adopted_goals"] += 1
-
-    def _choose_approacher(self, fused: FusedMap | None, task: str) -> None:
-        """``Team``'s rule: of the agents with a confirmed goal, only the nearest walks to it (a goal a
-        teammate adopts in this step shows in the fusion one step later)."""
-        p = self.policy
-        p.hold_approach = False
-        if not self.cfg.coordination.single_approacher or p.projector.confirmed is None:
-            return
-        claims = {self.agent_id: goal_distance_cells(p._agent_rc(), p.projector.confirmed.cells)}
-        if fused is not None:
-            claims.update(teammate_claims(fused.goals, fused.agent_poses, task, self.frame, self.agent_id))
-        p.hold_approach = approacher(claims) != self.agent_id
 
     def _fused_of(self, seq: int) -> bool:
         f = self.fused
         return (f is not None and f.complete_seq is not None and f.complete_seq >= seq
-                and f.contributor_seqs.get(self.agent_id, -1) >= seq)
+                and f.contributor_seqs.get(self.agent_id, -1) >= seq
+                and min(f.contributor_seqs.values()) >= self.episode_first_seq)
+
+    def _team_view(self, seq: int, own: np.ndarray) -> tuple[np.ndarray, FusedMap | None]:
+        """The fused map to plan on (own channels only), and this step's complete fusion if there is one.
+        Without this step's fusion: the max of the own map and the last fused map of this house."""
+        with self.cond:
+            fused = self.fused
+            current = self._fused_of(seq)
+        if current:
+            grid, _, _ = split_team_channels(fused.channels.astype(own.dtype, copy=False))
+            return grid, fused
+        if (fused is None or not fused.contributor_seqs or fused.channels.shape[0] != own.shape[0] + 2
+                or min(fused.contributor_seqs.values()) < self.episode_first_seq):
+            return own, None
+        grid, _, _ = split_team_channels(fused.channels.astype(own.dtype, copy=False))
+        return np.maximum(own, grid), None
+
+    def _sync_memory(self, fused: FusedMap | None) -> None:
+        """Take the team memory of this step's fusion, then replay what the team has not folded yet."""
+        memory = self.policy.memory
+        if fused is None or memory is None:
+            return
+        folded = fused.memory_seqs.get(self.agent_id)
+        if folded is None:
+            return
+        memory.adopt_entries(memory_entries(fused.memory), fused.memory_next_id)
+        self.unfolded = [(s, op) for s, op in self.unfolded if s > folded]
+        recording, memory.records_ops = memory.records_ops, False
+        for _, op in self.unfolded:
+            memory.apply(op)
+        memory.records_ops = recording
+        self.stats["memory_syncs"] += 1
+
+    def _see_team(self, fused: FusedMap | None, view: np.ndarray) -> np.ndarray:
+        """The team's trail, close looks and bodies (``Team`` computes them from its agents); returns the
+        planning map with the cells agents' bodies covered cleared, as in process."""
+        p = self.policy
+        if fused is not None:
+            _, close, trail = split_team_channels(fused.channels)
+            for agent, (x, y, _) in fused.agent_poses.items():
+                r, c = self.frame.world_to_cell(x, y)
+                if agent != self.agent_id and self.frame.in_bounds(r, c):
+                    self.teammate_trail[int(r), int(c)] = True
+            team = len(fused.contributors) > 1
+        else:
+            close, trail = p.close_seen, p.trail | self.teammate_trail
+            team = bool(self.teammate_trail.any())
+        bodies = None
+        if team:
+            bodies = dilate_mask(trail, self.body)
+            view = view.copy()
+            view[OBSTACLE][bodies] = 0.0
+        p.see_team(trail, close, bodies)
+        return view
+
+    def _follow_team(self, fused: FusedMap | None, seq: int) -> None:
+        p = self.policy
+        if fused is not None and fused.orders is not None and fused.orders.seq == seq:
+            orders = agent_orders(fused.orders, fused.goals, self.agent_id, self.frame)
+            self.stats["team_orders"] += 1
+        else:
+            orders = AgentOrders()  # alone: nobody's goal to adopt, nobody to hold back for
+            self.stats["solo_orders"] += 1
+        if orders.adopt is not None and p.confirmed_goal is None:
+            self.stats["adopted_goals"] += 1
+        p.follow(orders)
 
     def _await_assignment(self, proposal: Proposal, seq: int, mark: int):
-        same = 10.0
         deadline = time.monotonic() + self.rt.assignment_wait_s
         with self.cond:
             while self.fusion_alive and time.monotonic() < deadline:
@@ -256,7 +297,7 @@ class AgentService:
                     answers = number > mark and (a.seq is None or a.seq == seq)
                     entry = a.for_agent(self.agent_id) if answers else None
                     if entry is not None:
-                        pick = match_assignment(proposal, entry, same)
+                        pick = match_assignment(proposal, entry, SAME_FRONTIER_CELLS)
                         if pick is not None:
                             return pick
                 mark = self.assignment_count
@@ -272,28 +313,41 @@ class AgentService:
         radius = self.cfg.coordination.neighbour_radius_m / self.res
         return allocate_team([proposal], held, "greedy", radius)[0]
 
+    def _publish_map(self, seq: int, pose: tuple[float, float, float]) -> None:
+        p = self.policy
+        grid = with_team_channels(p.map.grid, p.close_seen, p.trail)
+        with self.cond:
+            full, self.resync = self.last_sent is None or self.resync, False
+        ops = [] if p.memory is None else p.memory.take_ops()
+        self.unfolded += [(seq, op) for op in ops]
+        # a resync sends every change not folded yet: the broker that lost them is gone
+        changes = self.unfolded if full else [(seq, op) for op in ops]
+        update = map_update(self.agent_id, seq, grid, None if full else self.last_sent, self.res, pose,
+                            goal=shared_goal(self._task_key(), p.confirmed_goal), team_channels=True)
+        update.claims = team_claims(p.claims())
+        update.memory_changes = [memory_change(op) for _, op in changes[-MAX_MEMORY_CHANGES:]]
+        if full and p.memory is not None:
+            update.memory = memory_records(p.memory)[:MAX_MEMORY_ENTRIES]
+        self.last_sent = grid
+        size = self.node.publish(key_map(self.node.mission, self.agent_id), update)
+        self.stats["map_bytes"] += size
+        self.stats["last_map_bytes"] = size
+
+    def _task_key(self) -> str:
+        return "" if self.task is None else f"{self.task.episode_id}/{self.task.index}"
+
     def step(self, obs: Observation) -> Command:
         p = self.policy
         seq = obs.seq
         self.last_seq, self.last_pose = seq, obs.pose
         p.perceive(AgentObservation(rgb=obs.rgb, depth=obs.depth, pose=obs.pose, intrinsics=obs.camera, step=seq,
                                     ground_truth=obs.to_ground_truth(), camera_height_m=obs.camera_height_m))
-        grid = p.map.grid
-        with self.cond:
-            full, self.resync = self.last_sent is None or self.resync, False
-        task = self._task_key()
-        update = map_update(self.agent_id, seq, grid, None if full else self.last_sent, self.res, obs.pose,
-                            goal=shared_goal(task, p.projector.confirmed))
-        self.last_sent = grid.copy()
-        size = self.node.publish(key_map(self.node.mission, self.agent_id), update)
-        self.stats["map_bytes"] += size
-        self.stats["last_map_bytes"] = size
-
-        view = self._fused_view(seq, grid)
-        fused = self._step_fusion(seq)
-        self._follow_teammates(fused)
-        self._adopt_team_goal(fused, task)
-        self._choose_approacher(fused, task)
+        self._publish_map(seq, obs.pose)
+        self._wait_for_fusion(seq)
+        view, fused = self._team_view(seq, p.map.grid)
+        self._sync_memory(fused)
+        view = self._see_team(fused, view)
+        self._follow_team(fused, seq)
         need = p.needs_frontier()
         proposal = p.propose(view) if need else None
         with self.cond:

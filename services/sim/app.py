@@ -42,10 +42,12 @@ log = logging.getLogger("goalvlm.sim")
 def observation_message(o: Any, seq: int) -> Observation:
     """A ``goalvlm.sim.world.Observation`` as the bus message."""
     gt = SimGroundTruth(instance_ids=o.instance_ids,
-                        instances=[InstanceRecord.from_info(i) for i in o.ground_truth.instances.values()])
+                        instances=[InstanceRecord.from_info(i) for i in o.ground_truth.instances.values()],
+                        noise_seed=o.ground_truth.noise_seed)
+    # exact depth: an agent on the bus maps the very frames the evaluator's agents map
     return Observation(agent_id=o.agent_id, seq=seq, rgb=o.rgb, depth=o.depth, pose=o.pose,
                        intrinsics=Intrinsics.from_camera(o.intrinsics), camera_height_m=o.camera_height_m,
-                       elevation_rad=o.elevation_rad, ground_truth=gt)
+                       elevation_rad=o.elevation_rad, ground_truth=gt, depth_codec="zlib")
 
 
 class SimService:

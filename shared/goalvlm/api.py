@@ -85,6 +85,8 @@ class GroundTruthModel(_Model):
     depth_f32: str | None = Field(None, min_length=1, description="base64 of zlib-compressed little-endian "
                                                                  "float32 (H, W) depth in metres (exact)")
     depth_mm_png: ImageB64 | None = Field(None, description="base64 16-bit single-channel PNG, depth in millimetres")
+    noise_seed: int | None = Field(None, ge=0, lt=2**63, description="the simulated world's seed for the "
+                                                                     "detector's noise (default: the server's)")
 
     @model_validator(mode="after")
     def _one_depth(self) -> GroundTruthModel:
@@ -227,6 +229,7 @@ def encode_detect_request(
             ],
             depth_f32=depth_f32,
             depth_mm_png=depth_png,
+            noise_seed=ground_truth.noise_seed,
         )
     return DetectRequest(image=b64encode_image(rgb, image_format), prompts=list(prompts), threshold=threshold,
                          ground_truth=gt)
@@ -267,7 +270,7 @@ def decode_detect_request(req: DetectRequest) -> tuple[np.ndarray, list[str], fl
                                           room=i.room, attributes=dict(i.attributes))
             for i in req.ground_truth.instances
         }
-        gt = P.GroundTruth(instance_ids=ids, instances=instances, depth=depth)
+        gt = P.GroundTruth(instance_ids=ids, instances=instances, depth=depth, noise_seed=req.ground_truth.noise_seed)
     return rgb, list(req.prompts), float(req.threshold), gt
 
 

@@ -112,6 +112,11 @@ class ObjectMemory:
     def entries(self) -> list[MemoryEntry]:
         return list(self._entries.values())
 
+    @property
+    def next_id(self) -> int:
+        """The id the next new entry gets."""
+        return self._next_id
+
     def by_id(self) -> dict[int, MemoryEntry]:
         """Every entry by its id (read-only use: the team rules look leads up here)."""
         return self._entries
@@ -297,6 +302,21 @@ class ObjectMemory:
         copy.refresh_from(self)
         copy.records_ops = True
         return copy
+
+    def adopt_entries(self, entries: list[MemoryEntry], next_id: int) -> None:
+        """Hold exactly ``entries`` from now on (the team memory as the fusion broker shares it); entry objects
+        of ids kept are updated in place."""
+        team = ObjectMemory(self.encoder, self.match_threshold, self.merge_radius_m, self.min_score,
+                            self.relation_radius_m)
+        team._embeddings = self._embeddings
+        for e in sorted(entries, key=lambda e: e.entry_id):
+            e.label = _normalise_label(e.label)
+            e.embedding = team._embed(e.label)
+            team._entries[e.entry_id] = e
+        team._next_id = max([int(next_id), *(i + 1 for i in team._entries)])
+        recording, self.records_ops = self.records_ops, False
+        self.refresh_from(team)
+        self.records_ops = recording
 
     def take_ops(self) -> list[MemoryOp]:
         """The changes recorded since the last call (a replica's share of the team memory's next fold)."""

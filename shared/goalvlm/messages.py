@@ -361,6 +361,7 @@ class SimGroundTruth(_Part):
 
     instance_ids: InstanceImage  # (H, W) int32, 0 = background / structure
     instances: list[InstanceRecord] = Field(default_factory=list)
+    noise_seed: int | None = Field(default=None, ge=0, lt=2**63)  # the world's seed for the sim detector
 
 
 class Setpoint(_Part):
@@ -385,6 +386,7 @@ class Observation(Message):
     """One RGB-D frame of one agent, stamped with the pose at capture time (gateway | sim -> agent)."""
 
     KIND: ClassVar[str] = "observation"
+    VERSION: ClassVar[int] = 2  # v2: ground_truth.noise_seed
 
     agent_id: int = Field(ge=0)
     seq: int = Field(ge=0)
@@ -426,7 +428,8 @@ class Observation(Message):
         if self.ground_truth is None:
             return None
         table = {r.instance_id: r.to_info() for r in self.ground_truth.instances}
-        return GroundTruth(instance_ids=self.ground_truth.instance_ids, instances=table, depth=self.depth)
+        return GroundTruth(instance_ids=self.ground_truth.instance_ids, instances=table, depth=self.depth,
+                           noise_seed=self.ground_truth.noise_seed)
 
 
 class Command(Message):
@@ -477,9 +480,72 @@ class SharedGoal(_Part):
 
     task: str  # "<episode_id>/<subtask index>": a goal belongs to one subtask
     centroid_world: tuple[float, float]
-    cells: list[Cell] = Field(default_factory=list, max_length=1024)  # the object's map cells (subsampled)
+    # the object's map cells (subsampled beyond the limit: 8192 cells of 5 cm are 20 m^2, no furniture is larger)
+    cells: list[Cell] = Field(default_factory=list, max_length=8192)
     score: float = Field(ge=0, le=1)
     n_detections: int = Field(ge=1)
+
+
+MAX_MEMORY_ENTRIES = 8192  # a house holds a few hundred remembered instances
+MAX_MEMORY_CHANGES = 1024  # one agent's changes to the team memory in one step (a frame holds a few dozen)
+Label = Annotated[str, Field(min_length=1, max_length=512)]
+Colour = tuple[Annotated[float, Field(ge=0, le=255)], Annotated[float, Field(ge=0, le=255)],
+               Annotated[float, Field(ge=0, le=255)]]
+
+
+class MemoryChange(_Part):
+    """One change an agent made to its replica of the team memory (``goalvlm.memory.MemoryOp``)."""
+
+    kind: Literal["add", "reject", "clear"]
+    label: str = Field(default="", max_length=512)
+    x: float = 0.0
+    y: float = 0.0
+    score: float = Field(default=0.0, ge=0, le=1)
+    step: int | None = Field(default=None, ge=0)
+    colour: Colour | None = None
+    entry_id: int | None = Field(default=None, ge=0, lt=2**31)
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> MemoryChange:
+        if self.kind == "add" and not self.label.strip():
+            raise ValueError("an add names a label")
+        if self.kind != "add" and self.entry_id is None:
+            raise ValueError(f"a {self.kind} names an entry_id")
+        return self
+
+
+class MemoryRecord(_Part):
+    """One entry of the team memory as the broker shares it (``goalvlm.memory.MemoryEntry``)."""
+
+    entry_id: int = Field(ge=0, lt=2**31)
+    label: Label
+    x: float
+    y: float
+    score: float = Field(ge=0, le=1)
+    count: int = Field(ge=1)
+    rejected: bool = False
+    first_step: int | None = Field(default=None, ge=0)
+    last_step: int | None = Field(default=None, ge=0)
+    colour: Colour | None = None
+    colour_count: int = Field(default=0, ge=0)
+
+
+class TeamClaims(_Part):
+    """What an agent claims beside its pose and goal, for the team rules (``goalvlm.team.AgentClaims``)."""
+
+    lead: int | None = Field(default=None, ge=0, lt=2**31)  # the memory entry it heads for
+    gave_up: list[tuple[float, float]] = Field(default_factory=list, max_length=256)  # goals it dropped
+    exhausted: bool = False
+
+
+class TeamOrders(_Part):
+    """The team's decision of one step (``goalvlm.team.TeamDecision``), keyed by agent id."""
+
+    seq: int = Field(ge=0)  # the step it decides
+    adopt: dict[int, int] = Field(default_factory=dict)  # agent -> the teammate whose goal (``goals``) it takes
+    hold_approach: list[int] = Field(default_factory=list)
+    hold_memory: list[int] = Field(default_factory=list)
+    teammates_exhausted: dict[int, bool] = Field(default_factory=dict)
 
 
 class MapUpdate(Message):
@@ -490,7 +556,7 @@ class MapUpdate(Message):
     """
 
     KIND: ClassVar[str] = "map_update"
-    VERSION: ClassVar[int] = 2  # v2: goal
+    VERSION: ClassVar[int] = 3  # v2: goal; v3: claims, memory_changes, memory
 
     agent_id: int = Field(ge=0)
     seq: int = Field(ge=0)
@@ -503,6 +569,11 @@ class MapUpdate(Message):
     full: bool = False
     pose: Pose2D | None = None
     goal: SharedGoal | None = None  # the goal this agent has confirmed after this step's perception
+    claims: TeamClaims | None = None
+    # what the agent changed in its replica of the team memory since its previous update, in order
+    memory_changes: list[MemoryChange] = Field(default_factory=list, max_length=MAX_MEMORY_CHANGES)
+    # the agent's whole replica, with a full update: a restarted broker takes the team memory from it
+    memory: list[MemoryRecord] | None = Field(default=None, max_length=MAX_MEMORY_ENTRIES)
 
     @model_validator(mode="after")
     def _window_fits(self) -> MapUpdate:
@@ -564,7 +635,7 @@ class FusedMap(Message):
     """The max-fused map of all agents (fusion -> agents; also served on a queryable)."""
 
     KIND: ClassVar[str] = "fused_map"
-    VERSION: ClassVar[int] = 4  # v2: contributor_seqs; v3: complete_seq; v4: goals
+    VERSION: ClassVar[int] = 5  # v2: contributor_seqs; v3: complete_seq; v4: goals; v5: orders, memory
 
     version: int = Field(ge=0)  # grows by one per published fusion
     timestamp: float = Field(default_factory=time.time)
@@ -581,6 +652,11 @@ class FusedMap(Message):
     # not "this step's fusion" even when their seqs are current.
     complete_seq: int | None = Field(default=None, ge=0)
     goals: dict[int, SharedGoal] = Field(default_factory=dict)  # contributor -> the goal it has confirmed
+    orders: TeamOrders | None = None  # the team's decision of step ``orders.seq``
+    # the team memory, and per agent the seq of its last update folded into it
+    memory: list[MemoryRecord] = Field(default_factory=list, max_length=MAX_MEMORY_ENTRIES)
+    memory_next_id: int = Field(default=0, ge=0)
+    memory_seqs: dict[int, int] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _channels_named(self) -> FusedMap:

@@ -33,6 +33,7 @@ class GroundTruth:
     instance_ids: np.ndarray  # (H, W) int32, 0 = background / structure
     instances: dict[int, InstanceInfo]
     depth: np.ndarray | None = None  # (H, W) metres, lets the sim backend attenuate by distance
+    noise_seed: int | None = None  # the world's seed for the sim backend's noise (None: the backend's own)
 
 
 @dataclass

@@ -50,6 +50,7 @@ class TeamDecision:
     """What each agent of the team is told to do before it plans its step."""
 
     adopt: dict[int, ConfirmedGoal] = field(default_factory=dict)  # agent -> a teammate's goal to take
+    goal_source: int | None = None  # the agent whose confirmed goal the team shares
     hold_approach: frozenset[int] = frozenset()  # a teammate is nearer the confirmed goal
     hold_memory: frozenset[int] = frozenset()  # a teammate is nearer the same remembered instance
     teammates_exhausted: dict[int, bool] = field(default_factory=dict)  # agent -> every teammate is out
@@ -89,10 +90,12 @@ def decide(claims: list[AgentClaims], frame: MapFrame, rules: CoordinationConfig
     """The team's decision for one step. ``memory`` is the team's object memory of this step (entry id ->
     entry): where each lead lies now, and whether a teammate has rejected it."""
     team = sorted(claims, key=lambda c: c.agent_id)
-    confirmed = [c.goal for c in team if c.goal is not None]
+    confirmed = [c for c in team if c.goal is not None]
     adopt: dict[int, ConfirmedGoal] = {}
+    source = None
     if confirmed:
-        best = max(confirmed, key=lambda g: g.score)
+        source = max(confirmed, key=lambda c: c.goal.score).agent_id
+        best = next(c.goal for c in confirmed if c.agent_id == source)
         bx, by = best.centroid_world
         for c in team:
             if c.goal is None and not any(math.hypot(bx - x, by - y) <= same_place_radius_m for x, y in c.gave_up):
@@ -114,8 +117,8 @@ def decide(claims: list[AgentClaims], frame: MapFrame, rules: CoordinationConfig
     walkers = {approacher(holders) for holders in leads.values()}
     hold_memory = {aid for holders in leads.values() for aid in holders if aid not in walkers}
     out = {c.agent_id: all(o.exhausted for o in team if o.agent_id != c.agent_id) for c in team}
-    return TeamDecision(adopt=adopt, hold_approach=frozenset(hold_approach), hold_memory=frozenset(hold_memory),
-                        teammates_exhausted=out)
+    return TeamDecision(adopt=adopt, goal_source=source, hold_approach=frozenset(hold_approach),
+                        hold_memory=frozenset(hold_memory), teammates_exhausted=out)
 
 
 def fold_memory(memory: ObjectMemory, ops: Mapping[int, list[MemoryOp]]) -> set[int]:

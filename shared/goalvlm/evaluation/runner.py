@@ -70,9 +70,7 @@ def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
     from goalvlm.memory import ObjectMemory
     from goalvlm.text import get_text_encoder
 
-    detector = make_detector(cfg.detector)
-    if hasattr(detector, "seed"):
-        detector.seed = int(seed)  # the sim detector's noise is a pure function of (seed, frame, prompt)
+    detector = make_detector(cfg.detector)  # the sim detector's noise follows the world's seed (its ground truth)
     reasoner = make_reasoner(cfg.reasoner) if cfg.policy.name == "goalvlm" and cfg.policy.use_reasoning else None
     memory = ObjectMemory(get_text_encoder(), match_threshold=cfg.policy.memory_match_threshold,
                           relation_radius_m=cfg.policy.memory_relation_radius_m)

@@ -20,16 +20,21 @@ from goalvlm.frontiers import Frontier
 from goalvlm.geometry import MapFrame
 from goalvlm.goal_projector import ConfirmedGoal
 from goalvlm.mapping import NUM_BASE_CHANNELS
+from goalvlm.memory import MemoryEntry, MemoryOp, ObjectMemory
 from goalvlm.messages import (
     AgentState,
     AssignedFrontier,
     FrontierUtilities,
     FrontierUtility,
     MapUpdate,
+    MemoryChange,
+    MemoryRecord,
     Pose2D,
     SharedGoal,
+    TeamClaims,
+    TeamOrders,
 )
-from goalvlm.team import goal_distance_cells
+from goalvlm.team import AgentClaims, AgentOrders, TeamDecision, goal_distance_cells
 
 BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
 
@@ -39,10 +44,28 @@ def channel_names(num_channels: int) -> list[str]:
     return BASE_CHANNEL_NAMES[:num_channels] + [f"semantic_{k}" for k in range(extra)]
 
 
+# an agent's map travels with two more channels the team fuses like the map (max = or): the cells it has
+# looked at from up close, and the cells its centre has stood on
+TEAM_CHANNEL_NAMES = ["close_seen", "trail"]
+
+
+def with_team_channels(grid: np.ndarray, close_seen: np.ndarray, trail: np.ndarray) -> np.ndarray:
+    return np.concatenate([grid, close_seen[None].astype(grid.dtype), trail[None].astype(grid.dtype)])
+
+
+def split_team_channels(channels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(map, close_seen, trail)`` of a map with the team channels last."""
+    return channels[:-2], channels[-2] > 0.5, channels[-1] > 0.5
+
+
 def map_update(agent_id: int, seq: int, current: np.ndarray, previous: np.ndarray | None, resolution_m: float,
-               pose: Pose2D | None = None, goal: SharedGoal | None = None) -> MapUpdate:
-    """The update from ``previous`` to ``current`` (``None``: the whole map); an empty window when equal."""
-    names = channel_names(current.shape[0])
+               pose: Pose2D | None = None, goal: SharedGoal | None = None, team_channels: bool = False) -> MapUpdate:
+    """The update from ``previous`` to ``current`` (``None``: the whole map); an empty window when equal.
+    ``team_channels``: the last two channels of ``current`` are ``TEAM_CHANNEL_NAMES``."""
+    if team_channels:
+        names = channel_names(current.shape[0] - len(TEAM_CHANNEL_NAMES)) + TEAM_CHANNEL_NAMES
+    else:
+        names = channel_names(current.shape[0])
     update = MapUpdate.from_maps(agent_id, seq, current, previous, names, resolution_m, pose=pose)
     if update is None:
         rows, cols = current.shape[1:]
@@ -53,7 +76,7 @@ def map_update(agent_id: int, seq: int, current: np.ndarray, previous: np.ndarra
     return update
 
 
-MAX_SHARED_GOAL_CELLS = 1024
+MAX_SHARED_GOAL_CELLS = 8192
 
 
 def shared_goal(task: str, goal: ConfirmedGoal | None) -> SharedGoal | None:
@@ -183,3 +206,53 @@ def waypoint_cell(frame: MapFrame, world_xy: tuple[float, float] | None) -> tupl
         return None
     r, c = frame.world_to_cell(world_xy[0], world_xy[1])
     return int(r), int(c)
+
+
+# ---------------------------------------------------------------------- the team: claims, orders, memory
+def team_claims(claims: AgentClaims) -> TeamClaims:
+    return TeamClaims(lead=claims.lead, gave_up=[(float(x), float(y)) for x, y in claims.gave_up[-256:]],
+                      exhausted=claims.exhausted)
+
+
+def agent_claims(agent_id: int, pose: Pose2D | None, goal: SharedGoal | None, claims: TeamClaims | None,
+                 frame: MapFrame) -> AgentClaims:
+    """An agent's claims as the broker rebuilds them from its map update of the step."""
+    claims = claims or TeamClaims()
+    return AgentClaims(agent_id=agent_id, pose=pose, goal=None if goal is None else confirmed_goal(goal, frame),
+                       lead=claims.lead, gave_up=tuple(tuple(p) for p in claims.gave_up), exhausted=claims.exhausted)
+
+
+def orders_message(decision: TeamDecision, seq: int) -> TeamOrders:
+    source = decision.goal_source
+    return TeamOrders(seq=seq, adopt={aid: source for aid in decision.adopt if source is not None},
+                      hold_approach=sorted(decision.hold_approach), hold_memory=sorted(decision.hold_memory),
+                      teammates_exhausted=dict(decision.teammates_exhausted))
+
+
+def agent_orders(msg: TeamOrders, goals: dict[int, SharedGoal], agent_id: int, frame: MapFrame) -> AgentOrders:
+    """This agent's share of the team's decision (its goal to adopt comes from the fusion's ``goals``)."""
+    source = msg.adopt.get(agent_id)
+    shared = goals.get(source) if source is not None else None
+    return AgentOrders(adopt=None if shared is None else confirmed_goal(shared, frame),
+                       hold_approach=agent_id in msg.hold_approach, hold_memory=agent_id in msg.hold_memory,
+                       teammates_exhausted=msg.teammates_exhausted.get(agent_id, True))
+
+
+def memory_change(op: MemoryOp) -> MemoryChange:
+    return MemoryChange(kind=op.kind, label=op.label, x=op.x, y=op.y, score=op.score, step=op.step,
+                        colour=op.colour, entry_id=op.entry_id)
+
+
+def memory_op(change: MemoryChange) -> MemoryOp:
+    return MemoryOp(kind=change.kind, label=change.label, x=change.x, y=change.y, score=change.score,
+                    step=change.step, colour=None if change.colour is None else tuple(change.colour),
+                    entry_id=change.entry_id)
+
+
+def memory_records(memory: ObjectMemory) -> list[MemoryRecord]:
+    return [MemoryRecord(**e.to_dict()) for e in memory.entries]
+
+
+def memory_entries(records: list[MemoryRecord]) -> list[MemoryEntry]:
+    return [MemoryEntry(**{**r.model_dump(), "colour": None if r.colour is None else tuple(r.colour)})
+            for r in records]

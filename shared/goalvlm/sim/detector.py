@@ -282,19 +282,19 @@ class SimDetector:
             self._prompt_cache[prompt] = key
         return key
 
-    def _bias(self, iid: int, category: str, prompt: str) -> float:
-        key = (iid, category, prompt)
+    def _bias(self, iid: int, category: str, prompt: str, seed: int) -> float:
+        key = (seed, iid, category, prompt)
         if key not in self._bias_cache:
             if len(self._bias_cache) >= _BIAS_CACHE_MAX:
                 self._bias_cache.clear()  # recomputed identically on demand: a cache, not state
-            rng = np.random.default_rng([self.seed, 1, iid, _stable_hash(category, prompt)])
+            rng = np.random.default_rng([seed, 1, iid, _stable_hash(category, prompt)])
             self._bias_cache[key] = float(rng.normal(0.0, self.params.instance_bias_std))
         return self._bias_cache[key]
 
-    def _bias_matrix(self, visible: list[_Visible], prompts: list[str]) -> np.ndarray:
+    def _bias_matrix(self, visible: list[_Visible], prompts: list[str], seed: int) -> np.ndarray:
         """``(prompts, instances)`` persistent biases: one cached row per instance for this prompt list (a
         policy sends the same list every frame), each entry exactly ``_bias`` of its pair."""
-        key = tuple(prompts)
+        key = (seed, *prompts)
         rows = self._bias_rows.get(key)
         if rows is None:
             if len(self._bias_rows) >= _BIAS_ROW_LISTS_MAX:
@@ -304,7 +304,7 @@ class SimDetector:
         for j, v in enumerate(visible):
             row = rows.get((v.instance_id, v.info.category))
             if row is None:
-                row = np.array([self._bias(v.instance_id, v.info.category, prompt) for prompt in prompts])
+                row = np.array([self._bias(v.instance_id, v.info.category, prompt, seed) for prompt in prompts])
                 rows[(v.instance_id, v.info.category)] = row
             out[:, j] = row
         return out
@@ -365,6 +365,8 @@ class SimDetector:
             return []
 
         p = self.params
+        # the world's own seed where the frame carries one: the noise is then the same in process and over HTTP
+        seed = self.seed if ground_truth.noise_seed is None else int(ground_truth.noise_seed)
         ids = np.ascontiguousarray(ids)
         frame_parts = [ids.tobytes(), str(ids.shape)]
         if ground_truth.depth is not None:
@@ -388,13 +390,13 @@ class SimDetector:
         # the streams of np.random.default_rng([seed, 2, frame_key, prompt hash]) (the words of a list of ints
         # are its values' words one after the other), seeded all at once (goalvlm.sim.seeding); a seeder per
         # call, so concurrent requests of a server never share a generator
-        frame_words = _seed_words(self.seed, 2, frame_key)
+        frame_words = _seed_words(seed, 2, frame_key)
         streams = StreamSeeder().streams([np.concatenate((frame_words, key.seed_words)) for key in keys])
         for k, rng in enumerate(streams):
             noise[k] = rng.normal(0.0, p.frame_noise_std, size=num_visible)
             missed[k] = rng.random(num_visible) < miss_prob
             spurious[k] = rng.random(3)
-        bias = self._bias_matrix(visible, prompts)
+        bias = self._bias_matrix(visible, prompts, seed)
         confidence = _sigmoid((sims - p.text_midpoint) / p.text_width + bias + noise)
         scores = np.where(missed, 0.0, confidence * visibility)
         for k in np.flatnonzero(spurious[:, 0] < p.spurious_rate):
@@ -407,7 +409,7 @@ class SimDetector:
         # most prompts fit nothing in view: only the others seed a mask stream
         for k in np.flatnonzero(((scores >= threshold) & (scores > 0.0)).any(axis=1)):
             prompt = prompts[k]
-            mask_rng = np.random.default_rng(_seed_words(self.seed, 3, frame_key, keys[k].digest))
+            mask_rng = np.random.default_rng(_seed_words(seed, 3, frame_key, keys[k].digest))
             for j in np.argsort(-scores[k], kind="stable"):
                 score = float(scores[k, j])
                 if score < threshold or score <= 0.0:

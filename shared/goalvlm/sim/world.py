@@ -228,7 +228,7 @@ class World:
             elif iid < 0:
                 other = agent_id_from_instance(iid)
                 infos[iid] = InstanceInfo(instance_id=iid, category=ROBOT_CATEGORY, description=f"robot {other}")
-        gt = GroundTruth(instance_ids=frame.instance_ids, instances=infos, depth=frame.depth)
+        gt = GroundTruth(instance_ids=frame.instance_ids, instances=infos, depth=frame.depth, noise_seed=self.seed)
         return Observation(
             agent_id=int(agent_id), step=self.step_count, rgb=frame.rgb, depth=frame.depth,
             instance_ids=frame.instance_ids, pose=agent.pose, intrinsics=self.intrinsics,
