@@ -27,7 +27,7 @@ from goalvlm.bus import (
     key_task,
 )
 from goalvlm.launcher import LocalStation, free_port
-from goalvlm.messages import Event, FusedMap, SimReport
+from goalvlm.messages import AgentState, Event, FusedMap, SimReport
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -244,25 +244,28 @@ def test_fusion_broker_killed_and_restarted_mid_episode(model_servers, tmp_path)
         run.close()
 
 
-PARITY_BUDGET = 40
+PARITY_BUDGET = 60
 
 
-def test_the_distributed_team_plays_the_episode_the_evaluator_plays(model_servers, tmp_path, monkeypatch):
+def test_the_distributed_team_plays_the_episode_the_evaluator_plays_and_shares_one_memory(
+        model_servers, tmp_path, monkeypatch):
     """The same 2-agent episode in process (``goalvlm eval``'s path) and through the real processes over
-    Zenoh: the same poses at every step and the same subtask results, with the team memory on."""
+    Zenoh: the same poses at every step and the same subtask results, with the team memory on; and in its
+    third subtask agent 1 walks to a towel only agent 0 has seen."""
     import dataclasses
 
     from goalvlm.config import GoalVLMConfig
     from goalvlm.evaluation.runner import EpisodeTrace, run_episode
     from goalvlm.runtime.episodes import load_episode
 
-    env = dict(RUN_ENV, GOALVLM_POLICY__STEP_BUDGET=str(PARITY_BUDGET))
+    env = dict(RUN_ENV, GOALVLM_POLICY__STEP_BUDGET=str(PARITY_BUDGET), GOALVLM_RUNTIME_FIRST_INDEX="15",
+               GOALVLM_RUNTIME_MAX_SUBTASKS="3")
     del env["GOALVLM_POLICY__USE_MEMORY"], env["GOALVLM_POLICY__START_SCAN_TURNS"]
     for k, v in env.items():
         monkeypatch.setenv(k, v)
     cfg = GoalVLMConfig()
-    loaded = load_episode("val", 1, 2, None, "small")
-    episode = dataclasses.replace(loaded.episode, tasks=list(loaded.episode.tasks)[:2])
+    loaded = load_episode("val", 15, 2, None, "small")
+    episode = dataclasses.replace(loaded.episode, tasks=list(loaded.episode.tasks)[:3])
     trace = EpisodeTrace()
     result, _ = run_episode(episode, cfg, trace=trace, scene=loaded.scene)
 
@@ -270,9 +273,24 @@ def test_the_distributed_team_plays_the_episode_the_evaluator_plays(model_server
     for key in ("GOALVLM_POLICY__USE_MEMORY", "GOALVLM_POLICY__START_SCAN_TURNS"):
         run.station.env.pop(key)
     run.station.env.update(env)
+    states: list[AgentState] = []
+    seen_by: dict[int, dict[int, list[int]]] = {}  # step -> the team memory's entry id -> who saw it
+
+    def on_fused(msg: FusedMap, key: str) -> None:
+        if msg.orders is not None:
+            with run.cond:
+                seen_by[msg.orders.seq] = {e.entry_id: e.seen_by for e in msg.memory}
+
+    def on_state(msg: AgentState, key: str) -> None:
+        with run.cond:
+            states.append(msg)
+
+    m = run.station.mission
+    run.station.hub.subscribe(key_fused_map(m), FusedMap, on_fused)
+    run.station.hub.subscribe(key_all_agents(m, "state"), AgentState, on_state)
     try:
         run.start_bus()
-        run.wait_mission(run.start_mission(), timeout_s=220.0)
+        run.wait_mission(run.start_mission(), timeout_s=400.0)
         agents = [run.diag("agent", i) for i in (0, 1)]
         rows, steps = run.rows(), run.step_log()
     finally:
@@ -282,9 +300,13 @@ def test_the_distributed_team_plays_the_episode_the_evaluator_plays(model_server
     distributed = [[tuple(s["poses"][str(i)][:2]) for s in steps] for i in (0, 1)]
     in_process = [[tuple(p) for p in t[1:]] for t in trace.trajectories]
     for i in (0, 1):
-        n = min(len(distributed[i]), len(in_process[i]))
-        assert n > 20
-        np.testing.assert_allclose(np.array(distributed[i][:n]), np.array(in_process[i][:n]), atol=1e-6,
+        assert len(distributed[i]) == len(in_process[i]) > 60
+        np.testing.assert_allclose(np.array(distributed[i]), np.array(in_process[i]), atol=1e-6,
                                    err_msg=f"agent {i}")
-    assert [(r["success"], int(r["steps"])) for r in rows] == [
-        (str(s.success), s.steps) for s in result.subtasks]
+    assert [(r["success"], int(r["steps"])) for r in rows] == [(str(s.success), s.steps) for s in result.subtasks]
+    # the team memory: agent 1 heads for an entry that only agent 0's sightings made, and walks there
+    walks = [s for s in states if s.agent_id == 1 and s.subtask_index == 2 and s.goal_source == "memory"
+             and s.lead is not None and seen_by.get(s.seq, {}).get(s.lead) == [0]]
+    assert walks, "agent 1 never headed for an instance only agent 0 saw"
+    positions = {tuple(round(v, 6) for v in s.pose[:2]) for s in walks}
+    assert len(positions) >= 3  # it walked, not only turned

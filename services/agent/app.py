@@ -392,7 +392,10 @@ class AgentService:
             subtask_index=self.task.index if self.task else None,
             frontier_id=s.frontier_id if s else None,
             waypoint=waypoint_cell(self.frame, s.frontier_world) if s else None,
-            degraded=degraded, why=s.why if s else "no task")
+            degraded=degraded, why=s.why if s else "no task",
+            goal_source=s.goal_source if s and s.goal_world is not None else None,
+            goal_world=s.goal_world if s else None,
+            lead=self.policy.lead.entry_id if self.policy is not None and self.policy.lead is not None else None)
         self.node.publish(key_state(self.node.mission, self.agent_id), msg)
 
     # ------------------------------------------------------------------ loop

@@ -36,9 +36,11 @@ from goalvlm.bus import (
     key_all_agents,
     key_all_frontier_utilities,
     key_assignment,
+    key_frontier_utilities,
     key_fused_map,
+    key_map,
+    key_state,
     key_task,
-    parse_agent_key,
 )
 from goalvlm.config import GoalVLMConfig
 from goalvlm.coordination import fuse_maps
@@ -160,13 +162,9 @@ class FusionBroker:
                     "seqs": {str(k): v for k, v in self.seqs.items()}}
 
     # ------------------------------------------------------------------ callbacks (short: check, store, notify)
-    def _sender(self, key: str, agent_id: int) -> bool:
+    def _sender(self, key: str, expected: str, agent_id: int) -> bool:
         """Whether a message on ``key`` comes from the agent it names (an agent puts only its own keys)."""
-        try:
-            _, key_agent, _ = parse_agent_key(key)
-        except ValueError:
-            key_agent = -1
-        if key_agent != agent_id:
+        if key != expected:
             self.rejected["agent id does not match the key"] += 1
             log.warning("dropped a message of agent %d on %s", agent_id, key)
             return False
@@ -185,7 +183,7 @@ class FusionBroker:
 
     def _on_map(self, msg: MapUpdate, key: str) -> None:
         with self.cond:
-            if not self._sender(key, msg.agent_id):
+            if not self._sender(key, key_map(self.node.mission, msg.agent_id), msg.agent_id):
                 return
             refusal = self._refusal(msg)
             if refusal is not None:
@@ -217,12 +215,12 @@ class FusionBroker:
 
     def _on_state(self, msg: AgentState, key: str) -> None:
         with self.cond:
-            if self._sender(key, msg.agent_id):
+            if self._sender(key, key_state(self.node.mission, msg.agent_id), msg.agent_id):
                 self.states[msg.agent_id] = msg
 
     def _on_utilities(self, msg: FrontierUtilities, key: str) -> None:
         with self.cond:
-            if not self._sender(key, msg.agent_id):
+            if not self._sender(key, key_frontier_utilities(self.node.mission, msg.agent_id), msg.agent_id):
                 return
             self.requests.setdefault(msg.seq, {})[msg.agent_id] = msg
             self.request_t0.setdefault(msg.seq, time.monotonic())

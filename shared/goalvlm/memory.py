@@ -41,6 +41,7 @@ class MemoryEntry:
     # mean RGB its masks showed (``goalvlm.appearance.mask_colour``) over the sightings that had an image
     colour: tuple[float, float, float] | None = None
     colour_count: int = 0
+    seen_by: tuple[int, ...] = ()  # the agents whose sightings went into it (set by the team memory's fold)
     embedding: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), repr=False, compare=False)
 
     @property
@@ -52,7 +53,7 @@ class MemoryEntry:
             "entry_id": self.entry_id, "label": self.label, "x": self.x, "y": self.y, "score": self.score,
             "count": self.count, "rejected": self.rejected, "first_step": self.first_step,
             "last_step": self.last_step, "colour": None if self.colour is None else list(self.colour),
-            "colour_count": self.colour_count,
+            "colour_count": self.colour_count, "seen_by": list(self.seen_by),
         }
 
 
@@ -318,6 +319,12 @@ class ObjectMemory:
         self.refresh_from(team)
         self.records_ops = recording
 
+    def note_sighting(self, entry_id: int, agent_id: int) -> None:
+        """Record that ``agent_id``'s sighting went into entry ``entry_id`` (diagnostics: who saw what)."""
+        entry = self._entries.get(entry_id)
+        if entry is not None and agent_id not in entry.seen_by:
+            entry.seen_by = tuple(sorted((*entry.seen_by, agent_id)))
+
     def take_ops(self) -> list[MemoryOp]:
         """The changes recorded since the last call (a replica's share of the team memory's next fold)."""
         ops, self._ops = self._ops, []
@@ -387,6 +394,7 @@ class ObjectMemory:
                      min_score=data["min_score"])
         for raw in data["entries"]:
             entry = MemoryEntry(**raw)
+            entry.seen_by = tuple(entry.seen_by)
             if entry.colour is not None:
                 entry.colour = tuple(float(c) for c in entry.colour)
             entry.label = _normalise_label(entry.label)

@@ -528,6 +528,7 @@ class MemoryRecord(_Part):
     last_step: int | None = Field(default=None, ge=0)
     colour: Colour | None = None
     colour_count: int = Field(default=0, ge=0)
+    seen_by: list[int] = Field(default_factory=list, max_length=256)  # the agents whose sightings it holds
 
 
 class TeamClaims(_Part):
@@ -741,6 +742,7 @@ class AgentState(Message):
     """What an agent is doing and why (agent -> everyone)."""
 
     KIND: ClassVar[str] = "agent_state"
+    VERSION: ClassVar[int] = 2  # v2: goal_source, goal_world, lead
 
     agent_id: int = Field(ge=0)
     seq: int = Field(ge=0)
@@ -754,6 +756,9 @@ class AgentState(Message):
     waypoint: Cell | None = None
     degraded: dict[str, bool] = Field(default_factory=dict)  # component -> degraded? (detector, reasoner, fusion)
     why: str = ""
+    goal_source: Literal["detector", "memory", "inspect"] | None = None  # what the agent approaches, if anything
+    goal_world: tuple[float, float] | None = None
+    lead: int | None = Field(default=None, ge=0)  # the team-memory entry it heads for
 
 
 EventKind = Literal[

@@ -127,7 +127,11 @@ def fold_memory(memory: ObjectMemory, ops: Mapping[int, list[MemoryOp]]) -> set[
     touched: set[int] = set()
     for agent_id in sorted(ops):
         for op in ops[agent_id]:
-            touched |= memory.apply(op)
+            ids = memory.apply(op)
+            if op.kind == "add":
+                for entry_id in ids:
+                    memory.note_sighting(entry_id, agent_id)
+            touched |= ids
     return touched
 
 

@@ -254,5 +254,5 @@ def memory_records(memory: ObjectMemory) -> list[MemoryRecord]:
 
 
 def memory_entries(records: list[MemoryRecord]) -> list[MemoryEntry]:
-    return [MemoryEntry(**{**r.model_dump(), "colour": None if r.colour is None else tuple(r.colour)})
-            for r in records]
+    return [MemoryEntry(**{**r.model_dump(), "colour": None if r.colour is None else tuple(r.colour),
+                           "seen_by": tuple(r.seen_by)}) for r in records]
