@@ -183,9 +183,9 @@ def test_an_invalid_literal_value_in_the_environment_is_refused(monkeypatch):
 
 
 def test_the_literal_names_are_the_names_their_consumers_know():
+    from goalvlm.agent import POLICIES
     from goalvlm.backends import DETECTORS, REASONERS
     from goalvlm.coordination import ALLOCATIONS
-    from goalvlm.policy import POLICIES
 
     assert set(get_args(DetectorBackend)) == set(DETECTORS)
     assert set(get_args(ReasonerBackend)) == set(REASONERS)

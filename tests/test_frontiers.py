@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+from goalvlm.agent import NavigationAgent
 from goalvlm.config import FrontierConfig, GoalVLMConfig
 from goalvlm.frontiers import (
     Frontier,
@@ -14,7 +15,6 @@ from goalvlm.frontiers import (
 from goalvlm.mapping import EXPLORED, NUM_BASE_CHANNELS, OBSTACLE
 from goalvlm.perception import ReasonRequest, ReasonResult
 from goalvlm.planning import geodesic_distance, traversable_map
-from goalvlm.policy import NavigationAgent
 
 CFG = FrontierConfig()  # K = 4, min size 10, pockets up to 20 cells filled
 

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 from goalvlm.actions import Action
+from goalvlm.agent import AgentObservation, Mode, NavigationAgent
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import CameraIntrinsics
 from goalvlm.perception import BackendUnavailable, Detection
-from goalvlm.policy import AgentObservation, Mode, NavigationAgent
 from goalvlm.synthetic import Box, render_depth, room_boxes
 from goalvlm.team import AgentOrders, Team, decide
 

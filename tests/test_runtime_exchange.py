@@ -98,9 +98,9 @@ def test_a_confirmed_goal_travels_the_bus_and_the_best_of_this_subtask_is_adopte
 
 
 def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_step():
+    from goalvlm.agent import NavigationAgent
     from goalvlm.config import GoalVLMConfig
     from goalvlm.messages import FusedMap, Task
-    from goalvlm.policy import NavigationAgent
     from goalvlm.runtime.settings import RuntimeSettings
 
     from services.agent.app import AgentService
@@ -127,9 +127,9 @@ def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_s
 
 
 def test_a_distributed_agent_keeps_the_team_trail_from_the_teammates_poses_in_the_fusion():
+    from goalvlm.agent import NavigationAgent
     from goalvlm.config import GoalVLMConfig
     from goalvlm.messages import FusedMap
-    from goalvlm.policy import NavigationAgent
     from goalvlm.runtime.settings import RuntimeSettings
 
     from services.agent.app import AgentService

@@ -2,9 +2,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from goalvlm.agent import FrontierChoice
 from goalvlm.evaluation.runner import config_for, run_episode
 from goalvlm.evaluation.scorers import by_position, summarise
-from goalvlm.policy import FrontierChoice
 from goalvlm.sim.episodes import generate_episode
 
 

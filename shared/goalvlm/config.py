@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 # the names a config may give; the CLIs take their ``choices`` from these (``typing.get_args``)
-PolicyName = Literal["goalvlm", "nearest-frontier", "random"]  # goalvlm.policy.POLICIES
+PolicyName = Literal["goalvlm", "nearest-frontier", "random"]  # goalvlm.agent.POLICIES
 Allocation = Literal["greedy", "optimal", "none"]  # goalvlm.coordination.allocate
 DetectorBackend = Literal["sim", "sam3", "http"]  # goalvlm.backends.DETECTORS
 ReasonerBackend = Literal["prior", "openai", "transformers", "http"]  # goalvlm.backends.REASONERS

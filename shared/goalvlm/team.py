@@ -142,7 +142,7 @@ class Team:
     def __init__(self, agents: list, memory: ObjectMemory | None = None, allocation: str = "greedy") -> None:
         if not agents:
             raise ValueError("a team needs at least one agent")
-        from goalvlm.policy import body_kernel
+        from goalvlm.agent import body_kernel
 
         if memory is not None and any(a.memory is memory for a in agents):
             raise ValueError("each agent works on its own replica of the team memory: pass memory.replica()")

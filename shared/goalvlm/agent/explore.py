@@ -166,7 +166,8 @@ class Explore:
         if self._arrived(target.waypoint, ctx.rc):
             ctx.state.why = f"at frontier {target.frontier_id}: looking around"
             return running(ctx.look_around(), ctx.state.why)
-        plan = ctx.planner.plan(ctx.obstacle, ctx.visited, ctx.cell, target.waypoint, collision=ctx.controller.collision)
+        plan = ctx.planner.plan(ctx.obstacle, ctx.visited, ctx.cell, target.waypoint,
+                                collision=ctx.controller.collision)
         if not plan.reachable:
             self.blacklist.append(target.waypoint)
             self.target = None  # re-allocated next step

@@ -88,8 +88,8 @@ class Perception:
                                     self.cfg.goal.description_mask_iou, self.cfg.goal.mask_overlap)
         self._remember(named, obs, obstacle, projected={id(best): goal_obs} if best is not None else {})
         if complete:  # else the last labels stand: the view has moved by one step
-            self.visible_labels = sorted({d.prompt for d in detections
-                                          if d.prompt not in (goal.text, goal.head) and d.prompt not in goal.check_only})
+            self.visible_labels = sorted({d.prompt for d in detections if d.prompt not in (goal.text, goal.head)
+                                          and d.prompt not in goal.check_only})
         self.value_map.fuse(self._step_confidence(goal, best), rays, obstacle)
         return Percept(confirmed=confirmed, sighting=sighting, hints=verdict.head_missed)
 

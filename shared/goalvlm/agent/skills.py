@@ -72,16 +72,20 @@ class StepContext:
         return self.controller.act(self.rc, self.pose[2], short_term_goal, at_goal=False)
 
     def forget_bump_marks(self) -> bool:
-        """Clear the controller's collision marks; False when there were none to clear."""
-        if not self.controller.collision.any():
-            return False
-        self.controller.collision[:] = False
-        self.state.collision_resets += 1
-        return True
+        return forget_bump_marks(self.controller, self.state)
 
     def arrived(self, cell: tuple[int, int], radius_m: float) -> bool:
         r, c = self.rc
         return math.hypot(cell[0] + 0.5 - r, cell[1] + 0.5 - c) * self.frame.resolution_m <= radius_m
+
+
+def forget_bump_marks(controller: Controller, state: AgentState) -> bool:
+    """Clear the controller's collision marks; False when there were none to clear."""
+    if not controller.collision.any():
+        return False
+    controller.collision[:] = False
+    state.collision_resets += 1
+    return True
 
 
 class StartScan:

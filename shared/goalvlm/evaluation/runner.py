@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from goalvlm.actions import Action
+from goalvlm.agent import AgentObservation, NavigationAgent
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
 from goalvlm.metrics import BUDGET_EXHAUSTED, STOP_CALLED, EpisodeResult, score_subtask
-from goalvlm.policy import AgentObservation, NavigationAgent
 from goalvlm.team import Team
 
 # a target "in view" for SearchPhases: a patch of about 6 x 6 pixels of the 160-pixel-wide processed frame

@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from goalvlm.policy import FrontierChoice
+from goalvlm.agent import FrontierChoice
 
 Scorer = Callable[[FrontierChoice, list[int], np.random.Generator], int | None]
 
