@@ -245,7 +245,7 @@ def blocks_agent(policy: str, keep_nearest: bool = False) -> tuple[NavigationAge
     cfg.frontiers.keep_nearest_candidate = keep_nearest
     nav = NavigationAgent(cfg)
     x, y = nav.frame.cell_to_world(*agent)
-    nav._pose = (float(x), float(y), 0.0)
+    nav.localise((float(x), float(y), 0.0))
     fused = np.zeros((NUM_BASE_CHANNELS, 200, 200), np.float32)
     fused[OBSTACLE], fused[EXPLORED] = obstacle, explored
     return nav, fused
@@ -258,7 +258,7 @@ def test_nearest_frontier_policy_chooses_among_every_frontier_and_skips_the_blac
     assert first.frontiers[int(np.argmax(first.utilities))].size == 24
     best_ranked = first.frontiers[0]
     assert best_ranked.size == 120
-    nav._blacklist.append(best_ranked.waypoint)
+    nav.explore.blacklist.append(best_ranked.waypoint)
     again = nav.propose(fused)
     assert len(again.frontiers) == 5
     assert all(f.waypoint != best_ranked.waypoint for f in again.frontiers)
@@ -268,7 +268,7 @@ def test_nearest_frontier_policy_chooses_among_every_frontier_and_skips_the_blac
 @pytest.mark.parametrize("keep_nearest", [False, True])
 def test_goalvlm_offers_k_candidates_cut_after_the_blacklist(keep_nearest):
     nav, fused = blocks_agent("goalvlm", keep_nearest)
-    nav._blacklist.append(nav.propose(fused).frontiers[0].waypoint)
+    nav.explore.blacklist.append(nav.propose(fused).frontiers[0].waypoint)
     offered = nav.propose(fused).frontiers
     assert len(offered) == nav.cfg.frontiers.max_candidates
     assert all(f.size == 120 for f in offered[:-1])

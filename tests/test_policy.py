@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from goalvlm.actions import Action
 from goalvlm.agent import AgentObservation, Mode, NavigationAgent
+from goalvlm.agent.scorers import Situation
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import CameraIntrinsics
 from goalvlm.perception import BackendUnavailable, Detection
@@ -288,7 +289,7 @@ def test_a_compound_goal_is_refused_where_its_broader_name_fits_the_mask_clearly
         agent.perceive(obs)
     assert ("door" in det.asked) == reject
     # asked to check the goal only: "door" is no label of the vocabulary, so it is not remembered
-    assert "door" not in {e.label for e in memory._entries.values()}
+    assert "door" not in {e.label for e in memory.entries}
     assert (agent.projector.confirmed is not None) == confirmed
     assert agent.state.goal_rejections == ({"a plain door": 3} if not confirmed else {})
     # a one-word goal has no broader name
@@ -329,12 +330,12 @@ def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
         agent.perceive(obs)
         if step in (1, 4, 7):
             assert det.asked == [["bathroom sink", "sink", "kitchen sink", "sofa"]], step
-            assert agent._visible_labels == ["kitchen sink", "sofa"]
+            assert agent.perception.visible_labels == ["kitchen sink", "sofa"]
         elif step == 5:
             assert det.asked == [["bathroom sink", "sink"], ["kitchen sink", "sofa"]]
         else:
             assert det.asked == [["bathroom sink", "sink"]], step  # the goal's broader name goes with it
-            assert agent._visible_labels == ["kitchen sink", "sofa"]  # the last step's labels stand
+            assert agent.perception.visible_labels == ["kitchen sink", "sofa"]  # the last step's labels stand
         det.asked.clear()
     # the one goal detection met its competitor on the same mask
     assert agent.state.goal_rejections == {"looks more like kitchen sink": 1}
@@ -343,12 +344,13 @@ def test_landmarks_asked_every_kth_step_and_wherever_the_goal_is_detected():
 def test_every_subtask_starts_with_a_look_around_that_a_sighting_cuts_short():
     cfg = small_cfg()
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])  # the goal is in the other room: nothing to see
-    agent = NavigationAgent(cfg, 0, detector=GoalBoxDetector(len(world_boxes())))
-    agent.detector.ids = world.observe(0)[1]
+    detector = GoalBoxDetector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=detector)
+    detector.ids = world.observe(0)[1]
     agent.start_subtask("refrigerator")
     actions = []
     for _ in range(cfg.policy.start_scan_turns + 1):
-        obs, agent.detector.ids = world.observe(0)
+        obs, detector.ids = world.observe(0)
         agent.perceive(obs)
         actions.append(agent.act())
         world.step(0, actions[-1])
@@ -356,10 +358,11 @@ def test_every_subtask_starts_with_a_look_around_that_a_sighting_cuts_short():
     assert actions[-1] != Action.TURN_LEFT or agent.state.why != "looking around before moving"
     # facing the goal from the start: two detections confirm it and the approach begins mid-scan
     world = BoxWorld(cfg, [(2.0, 1.6, math.pi)])
-    agent = NavigationAgent(cfg, 0, detector=GoalBoxDetector(len(world_boxes())))
+    detector = GoalBoxDetector(len(world_boxes()))
+    agent = NavigationAgent(cfg, 0, detector=detector)
     agent.start_subtask("refrigerator")
     for _ in range(3):
-        obs, agent.detector.ids = world.observe(0)
+        obs, detector.ids = world.observe(0)
         agent.perceive(obs)
         agent.act()
     assert agent.projector.confirmed is not None and agent.state.why != "looking around before moving"
@@ -393,7 +396,7 @@ def test_a_description_seen_without_its_head_noun_is_walked_up_to_once_then_left
     assert "inspect" in sources
     assert closest <= cfg.policy.inspect_radius_m + 0.3
     assert agent.state.inspections == 1  # looked at once, then left for good
-    assert agent._inspect is None and len(agent._inspected) == 1
+    assert agent.leads.inspect is None and len(agent.leads.inspected) == 1
     assert agent.state.goal_rejections["head noun not detected"] > 0
 
 
@@ -487,7 +490,7 @@ def test_an_agent_that_could_not_reach_the_shared_goal_hands_it_to_the_teammate_
     decide_and_follow()
     assert near.confirmed_goal is not None and far.orders.hold_approach and not near.orders.hold_approach
 
-    near._abandoned_goals.append((gx + 0.3, gy))  # it got no closer to it (the same place): dropped
+    near.approach.abandoned.append((gx + 0.3, gy))  # it got no closer to it (the same place): dropped
     near.projector.reset()
     assert near.gave_up_on(goal)
     decide_and_follow()
@@ -506,7 +509,7 @@ def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_
     world = BoxWorld(cfg, [(-2.0, -1.0, 0.0)])
     agent = NavigationAgent(cfg, 0)
     agent.start_subtask("refrigerator")
-    agent._scan_left = 0
+    agent.scan.cancel()
     r, c = agent.frame.world_to_cell(-2.0, 1.0)
     goal = ConfirmedGoal(centroid_world=(-2.0, 1.0), centroid_cell=(int(r), int(c)),
                          cells=(np.array([int(r)]), np.array([int(c)])), score=0.9, n_detections=2)
@@ -519,7 +522,7 @@ def test_an_agent_that_gets_no_closer_to_its_goal_drops_it_and_remembers_giving_
     assert all(held[:cfg.policy.approach_stall_steps]) and not held[-1]
     assert agent.gave_up_on(goal)
     # stuck 2 m from it: its own sightings are refused only where that is within the configured distance
-    assert agent._refused_here(goal.centroid_world) == (refuse_within_m == 2.5)
+    assert agent.approach.refused_here(goal.centroid_world, cfg.goal.same_place_radius_m) == (refuse_within_m == 2.5)
 
 
 @pytest.mark.parametrize("refuse", [True, False])
@@ -530,9 +533,9 @@ def test_a_goal_dropped_for_a_stalled_approach_near_it_is_not_confirmed_again_by
     det = GoalBoxDetector(goal_id)
     agent = NavigationAgent(cfg, 0, detector=det)
     agent.start_subtask("refrigerator")
-    agent._abandoned_goals.append((0.5, 1.5))  # where it gave the goal up earlier in this subtask
+    agent.approach.abandoned.append((0.5, 1.5))  # where it gave the goal up earlier in this subtask
     if refuse:
-        agent._refused_goals.append((0.5, 1.5))  # ... stuck next to it (refuse_abandoned_within_m)
+        agent.approach.refused.append((0.5, 1.5))  # ... stuck next to it (refuse_abandoned_within_m)
     for _ in range(4):
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
@@ -543,7 +546,7 @@ def test_a_goal_dropped_for_a_stalled_approach_near_it_is_not_confirmed_again_by
     else:
         assert agent.projector.confirmed is not None
     # with the goal dropped somewhere else, the same sightings confirm it
-    agent._refused_goals[:] = [(-2.0, -1.5)]
+    agent.approach.refused[:] = [(-2.0, -1.5)]
     for _ in range(2):
         obs, det.ids = world.observe(0)
         agent.perceive(obs)
@@ -559,11 +562,11 @@ def test_the_goal_wall_check_ignores_tall_cells_where_an_agent_has_stood():
     agent.trail[int(stood[0]), int(stood[1])] = True
     for r, c in (stood, wall):
         tall[int(r) - 2:int(r) + 3, int(c) - 2:int(c) + 3] = True  # a body-sized blob on each
-    blockers = agent._goal_sight_blockers(tall)
+    blockers = agent.sight_blockers(tall)
     assert not blockers[int(stood[0]) - 2:int(stood[0]) + 3, int(stood[1]) - 2:int(stood[1]) + 3].any()
     assert blockers[int(wall[0]) - 2:int(wall[0]) + 3, int(wall[1]) - 2:int(wall[1]) + 3].all()
     cfg.goal.wall_check_skips_trails = False
-    assert np.array_equal(agent._goal_sight_blockers(tall), tall)
+    assert np.array_equal(agent.sight_blockers(tall), tall)
 
 
 def test_a_single_sighting_in_the_look_around_is_looked_at_again_until_confirmed():
@@ -618,7 +621,7 @@ def test_a_memory_lead_a_teammate_already_rejected_is_dropped_not_walked_to():
     agents = [NavigationAgent(cfg, i, memory=memory) for i in range(2)]
     for agent in agents:
         agent.start_subtask("refrigerator")
-        agent._scan_left = 0
+        agent.scan.cancel()
     assert all(agent.lead is entry for agent in agents)
     agents[0].perceive(world.observe(0)[0])
     agents[0].act()
@@ -683,10 +686,10 @@ def test_the_value_map_paints_the_reasoners_gate_or_only_the_detectors_goal_scor
     cfg.policy.name = "goalvlm"
     cfg.value_map.confidence = confidence
     agent = NavigationAgent(cfg, reasoner=ConstantGateReasoner())
-    agent.state.goal_text = "refrigerator"
+    agent.start_subtask("refrigerator")
     weak = Detection(prompt="refrigerator", score=0.3, box=(0, 0, 4, 4), mask=np.ones((4, 4), bool))
-    assert agent._step_confidence(weak) == pytest.approx(expected)
-    assert agent._step_confidence(None) == pytest.approx(0.9 if confidence == "gate" else 0.0)
+    assert agent.perception.step_confidence(agent.goal, weak) == pytest.approx(expected)
+    assert agent.perception.step_confidence(agent.goal, None) == pytest.approx(0.9 if confidence == "gate" else 0.0)
 
 
 def test_among_instances_the_named_labels_rank_alike_a_description_walks_to_the_best_detection():
@@ -758,11 +761,13 @@ def test_a_small_objects_head_noun_on_a_mask_a_pixel_wider_verifies_it_only_by_t
     agent.start_subtask(DESCRIPTION)
     description = _square_detection(DESCRIPTION, 0.8, 20, 20, 6)
     head = _square_detection("refrigerator", 0.8, 18, 18, 10)
-    kept, missed = agent._verified([description], [description, head])
+    verdict = agent.goal.verify([description, head], cfg.goal)
+    kept, missed = verdict.kept, verdict.head_missed
     assert (kept, missed) == (([description], []) if overlap == "smaller" else ([], [description]))
     neighbour = _square_detection("refrigerator", 0.8, 20, 26, 10)  # shares no pixel, abuts its right side
     touching = _square_detection("refrigerator", 0.8, 20, 25, 10)  # overlaps its last column: 6 of 36 px
-    assert agent._verified([description], [description, neighbour, touching]) == ([], [description])
+    verdict = agent.goal.verify([description, neighbour, touching], cfg.goal)
+    assert (verdict.kept, verdict.head_missed) == ([], [description])
 
 
 class FavoursFrontier:
@@ -790,7 +795,7 @@ def test_near_the_start_of_a_subtask_the_distance_term_weighs_start_distance_wei
     cfg.policy.start_distance_path_m = 3.0
     agent = NavigationAgent(cfg, 0, reasoner=FavoursFrontier(favourite=2))
     agent.start_subtask("refrigerator")
-    agent._pose = (0.0, 0.0, 0.0)
+    agent.localise((0.0, 0.0, 0.0))
 
     def frontier(fid: int, col: int, distance: float) -> Frontier:
         return Frontier(fid, np.array([[100, col]]), 20, (100.0, float(col)), (100, col), distance, 1.0)
@@ -798,8 +803,9 @@ def test_near_the_start_of_a_subtask_the_distance_term_weighs_start_distance_wei
     near, far = frontier(1, 140, 2.0), frontier(2, 160, 3.0)
 
     def pick() -> int:
-        proposal = agent._goalvlm_utilities([near, far])
-        return proposal.frontiers[int(np.argmax(proposal.utilities))].frontier_id
+        situation = Situation(0, (0.0, 0.0, 0.0), "refrigerator", [], agent.subtask_path_m)
+        utilities = agent.scorer.utilities([near, far], situation)
+        return [near, far][int(np.argmax(utilities))].frontier_id
 
     assert pick() == near.frontier_id  # at the start: the near frontier, though the reasoner rates it low
     agent.subtask_path_m = 3.5
@@ -860,7 +866,7 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     det = Detector(len(world_boxes()))
     agent = NavigationAgent(cfg, 0, detector=det, memory=memory)
     agent.start_subtask(description)
-    assert agent._goal_anchors == {"sofa"}
+    assert agent.goal.anchors == {"sofa"}
     actions, confirmed = [], None
     for _ in range(40):
         obs, det.ids = world.observe(0)
@@ -881,7 +887,7 @@ def test_a_description_goal_is_refused_at_the_stop_where_none_of_its_named_landm
     assert confirmed is not None and agent.gave_up_on(confirmed) == (not stops)
     # switched off, or for a bare category, nothing is checked
     agent.start_subtask("refrigerator")
-    assert agent._goal_anchors == set()
+    assert agent.goal.anchors == set()
 
 
 def test_a_remembered_instance_rejected_for_a_description_stays_rejected_on_the_next_subtask():

@@ -20,7 +20,6 @@ from goalvlm.runtime.exchange import (
     match_assignment,
     proposal_from_message,
     shared_goal,
-    team_goal,
     utilities_message,
 )
 
@@ -79,9 +78,9 @@ def test_an_assignment_maps_back_to_the_agents_own_frontier_or_to_none():
     assert match_assignment(proposal, AssignedFrontier(agent_id=0, frontier_id=3, waypoint=(200, 200))) is None
 
 
-def test_a_confirmed_goal_travels_the_bus_and_the_best_of_this_subtask_is_adopted():
+def test_a_confirmed_goal_travels_the_bus_subsampled_to_fit_the_message():
     frame = MapFrame.from_config(MappingConfig())
-    rows, cols = np.mgrid[100:150, 200:250]  # 2500 cells: subsampled to fit the message
+    rows, cols = np.mgrid[100:200, 200:300]  # 10000 cells: subsampled to fit the message
     goal = ConfirmedGoal(centroid_world=(1.0, 2.0), centroid_cell=(125, 225), cells=(rows.ravel(), cols.ravel()),
                          score=0.8, n_detections=3)
     shared = shared_goal("ep/2", goal)
@@ -91,80 +90,50 @@ def test_a_confirmed_goal_travels_the_bus_and_the_best_of_this_subtask_is_adopte
     back = confirmed_goal(update.goal, frame)
     assert back.centroid_world == (1.0, 2.0) and back.n_detections == 3 and back.score == 0.8
     assert set(zip(*back.cells, strict=True)) <= set(zip(rows.ravel(), cols.ravel(), strict=True))
-    weaker = shared.model_copy(update={"score": 0.5})
-    stale = shared.model_copy(update={"score": 0.99, "task": "ep/1"})  # the previous subtask's
-    assert team_goal({0: weaker, 2: shared, 3: stale}, "ep/2", exclude=1) is shared
-    assert team_goal({1: shared}, "ep/2", exclude=1) is None  # its own goal is not news to an agent
 
 
-def test_an_agent_adopts_a_teammates_goal_only_from_the_complete_fusion_of_its_step():
-    from goalvlm.agent import NavigationAgent
-    from goalvlm.config import GoalVLMConfig
-    from goalvlm.messages import FusedMap, Task
-    from goalvlm.runtime.settings import RuntimeSettings
-
-    from services.agent.app import AgentService
-
-    cfg = GoalVLMConfig()
-    service = AgentService(cfg, RuntimeSettings(), node=None, agent_id=0)
-    service.policy = NavigationAgent(cfg, 0)
-    service.task = Task(episode_id="ep", index=2, num_subtasks=5, goal_text="sofa", kind="object", category="sofa")
-    goal = SharedGoal(task="ep/2", centroid_world=(1.0, 2.0), cells=[(250, 260)], score=0.7, n_detections=2)
-    channels = np.zeros((3, 4, 4), np.uint8)
-
-    def fused(complete_seq):
-        return FusedMap(version=1, resolution_m=0.05, channel_names=["obstacle", "explored", "visited"],
-                        channels=channels, contributors=[0, 1], contributor_seqs={0: 5, 1: 5},
-                        complete_seq=complete_seq, goals={1: goal})
-
-    service.fused = fused(None)  # agent 1's update of step 5 is in, but not every live agent's
-    service._adopt_team_goal(service._step_fusion(5), "ep/2")
-    assert service.policy.projector.confirmed is None
-    service.fused = fused(5)
-    service._adopt_team_goal(service._step_fusion(5), "ep/2")
-    assert service.policy.projector.confirmed.centroid_world == (1.0, 2.0)
-    assert service.stats["adopted_goals"] == 1
-
-
-def test_a_distributed_agent_keeps_the_team_trail_from_the_teammates_poses_in_the_fusion():
-    from goalvlm.agent import NavigationAgent
-    from goalvlm.config import GoalVLMConfig
-    from goalvlm.messages import FusedMap
-    from goalvlm.runtime.settings import RuntimeSettings
-
-    from services.agent.app import AgentService
-
-    cfg = GoalVLMConfig()
-    service = AgentService(cfg, RuntimeSettings(), node=None, agent_id=0)
-    service.policy = NavigationAgent(cfg, 0)
-    channels = np.zeros((3, 4, 4), np.uint8)
-    for step, teammate_xy in enumerate([(1.0, 2.0), (1.25, 2.0)]):
-        fused = FusedMap(version=1, resolution_m=0.05, channel_names=["obstacle", "explored", "visited"],
-                         channels=channels, contributors=[0, 1], contributor_seqs={0: step, 1: step},
-                         complete_seq=step, agent_poses={0: (-3.0, 0.0, 0.0), 1: (*teammate_xy, 0.0)})
-        service._follow_teammates(fused)
-    trail = service.policy._team_trail
-    frame = service.frame
-    for x in (1.0, 1.25):
-        assert trail[tuple(int(v) for v in frame.world_to_cell(x, 2.0))]
-    assert not trail[tuple(int(v) for v in frame.world_to_cell(-3.0, 0.0))]  # its own pose comes from its trail
-    assert trail.sum() == 2
-    # a tall cell where the teammate stood no longer hides a goal from this agent (Team's rule, in process)
-    tall = np.zeros(frame.shape, bool)
-    tall[frame.world_to_cell(1.0, 2.0)] = True
-    assert not service.policy._goal_sight_blockers(tall).any()
-    service._follow_teammates(None)  # a step without a complete fusion keeps what was seen
-    assert service.policy._team_trail.sum() == 2
-
-
-def test_teammate_claims_are_each_teammates_distance_to_its_own_goal_of_this_subtask():
-    from goalvlm.geometry import MapFrame
-    from goalvlm.runtime.exchange import teammate_claims
+def test_the_team_decision_travels_the_bus_and_tells_each_agent_its_share():
+    from goalvlm.config import CoordinationConfig
+    from goalvlm.runtime.exchange import agent_claims, agent_orders, orders_message, team_claims
+    from goalvlm.team import AgentClaims, decide
 
     frame = MapFrame(resolution_m=0.05, size_cells=100)
-    goal = SharedGoal(task="ep/2", centroid_world=(0.0, 0.0), cells=[(50, 60)], score=0.7, n_detections=2)
-    stale = goal.model_copy(update={"task": "ep/1"})
-    poses = {0: (0.025, 0.025, 0.0), 1: (0.025, 0.025, 0.0), 2: (0.0, 0.0, 0.0)}
-    claims = teammate_claims({0: goal, 1: goal, 2: stale, 3: goal}, poses, "ep/2", frame, exclude=0)
-    # agent 1 stands in cell (50, 50), ten cells from the goal cell; 2's goal is stale, 3 has no pose
-    assert list(claims) == [1] and math.isclose(claims[1], 10.0)
+    shared = SharedGoal(task="ep/2", centroid_world=(0.0, 0.0), cells=[(50, 60)], score=0.7, n_detections=2)
+    poses = {0: (0.025, 0.025, 0.0), 1: (-1.0, -1.0, 0.0), 2: (1.0, 1.0, 0.0)}
+    claims = [agent_claims(0, poses[0], shared, team_claims(AgentClaims(0, poses[0])), frame),
+              agent_claims(1, poses[1], None, team_claims(AgentClaims(1, poses[1], exhausted=True)), frame),
+              agent_claims(2, poses[2], None, team_claims(AgentClaims(2, poses[2], gave_up=((0.1, 0.0),))), frame)]
+    decision = decide(claims, frame, CoordinationConfig(), 0.75, {})
+    msg = orders_message(decision, seq=7)
+    assert msg.adopt == {1: 0} and msg.hold_approach == [1]  # agent 2 gave this very goal up: not handed back
+    orders = [agent_orders(msg, {0: shared}, aid, frame) for aid in (0, 1, 2)]
+    assert orders[1].adopt is not None and orders[1].adopt.centroid_world == (0.0, 0.0) and orders[1].hold_approach
+    assert orders[0].adopt is None and not orders[0].hold_approach and orders[2].adopt is None
+    assert [o.teammates_exhausted for o in orders] == [False, False, False]
+
+
+def test_the_team_memory_travels_the_bus_and_replicas_are_updated_in_place():
+    from goalvlm.memory import MemoryOp, ObjectMemory
+    from goalvlm.runtime.exchange import memory_change, memory_entries, memory_op, memory_records
+    from goalvlm.team import fold_memory
+
+    class Words:
+        def encode(self, texts):
+            return np.ones((len(texts), 2), np.float32) / math.sqrt(2)
+
+    team = ObjectMemory(Words())
+    replicas = [team.replica(), team.replica()]
+    replicas[0].add("sofa", 1.0, 1.0, 0.9, step=1)
+    replicas[1].add("sofa", 1.2, 1.0, 0.7, step=1, colour=(10.0, 20.0, 30.0))  # the same sofa
+    replicas[1].add("lamp", -2.0, 0.0, 0.8, step=1)
+    ops = {i: [memory_op(memory_change(op)) for op in r.take_ops()] for i, r in enumerate(replicas)}
+    fold_memory(team, ops)
+    assert [(e.label, e.count, e.seen_by) for e in team.entries] == [("sofa", 2, (0, 1)), ("lamp", 1, (1,))]
+    lead = replicas[0].entries[0]
+    replicas[0].adopt_entries(memory_entries(memory_records(team)), team.next_id)
+    assert replicas[0].entries[0] is lead and lead.count == 2 and lead.colour == (10.0, 20.0, 30.0)
+    assert [e.entry_id for e in replicas[0].entries] == [e.entry_id for e in team.entries]
+    replicas[1].mark_rejected(1)  # a verdict travels too, and never makes an entry of an unknown id
+    stale = MemoryOp("reject", entry_id=99)
+    fold_memory(team, {1: [memory_op(memory_change(op)) for op in [*replicas[1].take_ops(), stale]]})
+    assert team.by_id()[1].rejected and 99 not in team.by_id()

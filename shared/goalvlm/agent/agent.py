@@ -137,6 +137,10 @@ class NavigationAgent:
         if isinstance(self.scorer, GoalVLMScorer):
             self.scorer.choice_log = log
 
+    def localise(self, pose: tuple[float, float, float]) -> None:
+        """Take a pose without perceiving (a map handed over from elsewhere, a relocalisation)."""
+        self._pose = pose
+
     def gave_up_on(self, goal: ConfirmedGoal) -> bool:
         """Whether this agent dropped ``goal`` (or one in the same place) in this subtask."""
         return self.approach.gave_up_on(goal, self.cfg.goal.same_place_radius_m)
@@ -172,7 +176,7 @@ class NavigationAgent:
         self.explore.on_step()
         self.trail[self._cell()] = True
         radius = self.cfg.goal.same_place_radius_m
-        percept = self.perception.sense(obs, self.goal, self._sight_blockers,
+        percept = self.perception.sense(obs, self.goal, self.sight_blockers,
                                         lambda xy: self.approach.refused_here(xy, radius))
         self.glance.sighting = percept.sighting
         p = self.cfg.policy
@@ -280,7 +284,7 @@ class NavigationAgent:
         near_bump = dilate_mask(self.controller.collision, _BUMP_KERNEL)
         return (grown & ~near_bump) | trail
 
-    def _sight_blockers(self, tall: np.ndarray) -> np.ndarray:
+    def sight_blockers(self, tall: np.ndarray) -> np.ndarray:
         """The tall cells that may hide the goal from the agent: none within an agent radius of where an agent
         has stood, where nothing static can be -- a teammate's body mapped there would veto every later sighting
         through that spot, often of the goal the teammate stood next to."""

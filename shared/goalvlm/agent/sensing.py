@@ -90,7 +90,7 @@ class Perception:
         if complete:  # else the last labels stand: the view has moved by one step
             self.visible_labels = sorted({d.prompt for d in detections if d.prompt not in (goal.text, goal.head)
                                           and d.prompt not in goal.check_only})
-        self.value_map.fuse(self._step_confidence(goal, best), rays, obstacle)
+        self.value_map.fuse(self.step_confidence(goal, best), rays, obstacle)
         return Percept(confirmed=confirmed, sighting=sighting, hints=verdict.head_missed)
 
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
@@ -166,7 +166,7 @@ class Perception:
             colour = mask_colour(obs.rgb, det.mask) if with_colour else None
             self.memory.add(det.prompt, x, y, min(1.0, float(det.score)), step=obs.step, colour=colour)
 
-    def _step_confidence(self, goal: Goal, best_goal: Detection | None) -> float:
+    def step_confidence(self, goal: Goal, best_goal: Detection | None) -> float:
         """``c_t``: the reasoner's gate (is the target plausibly here) or, without reasoning, the detector."""
         det = 0.0 if best_goal is None else float(best_goal.score)
         if (self.cfg.policy.name != "goalvlm" or not self.cfg.policy.use_reasoning or self.reasoner is None

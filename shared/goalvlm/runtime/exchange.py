@@ -97,28 +97,6 @@ def confirmed_goal(goal: SharedGoal, frame: MapFrame) -> ConfirmedGoal:
                          cells=(cells[:, 0], cells[:, 1]), score=goal.score, n_detections=goal.n_detections)
 
 
-def team_goal(goals: dict[int, SharedGoal], task: str, exclude: int) -> SharedGoal | None:
-    """The goal to adopt from a step's fused map: the best-scoring one of this subtask (lowest id on ties),
-    as ``Team`` picks it."""
-    mine = [(aid, g) for aid, g in sorted(goals.items()) if aid != exclude and g.task == task]
-    if not mine:
-        return None
-    return max(mine, key=lambda item: (item[1].score, -item[0]))[1]
-
-
-def teammate_claims(goals: dict[int, SharedGoal], poses: dict[int, Pose2D], task: str, frame: MapFrame,
-                    exclude: int) -> dict[int, float]:
-    """For ``policy.approacher``: each teammate holding a goal of this subtask, and how far (cells) it stands
-    from that goal's cells, from one step's fused map (``FusedMap.goals`` and ``agent_poses``)."""
-    claims = {}
-    for aid, goal in goals.items():
-        pose = poses.get(aid)
-        if aid == exclude or goal.task != task or pose is None or not goal.cells:
-            continue
-        claims[aid] = goal_distance_cells(frame.world_to_rc(pose[0], pose[1]), confirmed_goal(goal, frame).cells)
-    return claims
-
-
 def apply_update(maps: dict[int, np.ndarray], update: MapUpdate) -> np.ndarray:
     """Write ``update`` into the broker's copy of that agent's map (a fresh zero map when it has none, or
     when the shape changed) and return it."""
