@@ -34,7 +34,7 @@ from goalvlm.messages import (
     TeamClaims,
     TeamOrders,
 )
-from goalvlm.team import AgentClaims, AgentOrders, TeamDecision, goal_distance_cells
+from goalvlm.team import AgentClaims, AgentOrders, TeamDecision
 
 BASE_CHANNEL_NAMES = ["obstacle", "explored", "visited"]
 
