@@ -47,6 +47,7 @@ from goalvlm.coordination import fuse_maps
 from goalvlm.geometry import MapFrame
 from goalvlm.memory import MemoryOp, ObjectMemory
 from goalvlm.messages import (
+    MAX_MEMORY_ENTRIES,
     AgentState,
     AssignedFrontier,
     Assignment,
@@ -81,6 +82,9 @@ from services.common.bus_service import (
 )
 
 log = logging.getLogger("goalvlm.fusion")
+
+# a station flies a handful of robots: beyond this many map copies an agent id is a flood, not a robot
+MAX_AGENTS = 64
 
 
 class _NoEmbedding:
@@ -179,6 +183,8 @@ class FusionBroker:
             return f"resolution {msg.resolution_m} m is not the station's {self.res} m"
         if msg.seq < self.seqs.get(msg.agent_id, -1) and not msg.full:
             return f"step {msg.seq} is older than the agent's last ({self.seqs[msg.agent_id]})"
+        if msg.agent_id not in self.maps and len(self.maps) >= MAX_AGENTS:
+            return f"agent {msg.agent_id} is one more than the {MAX_AGENTS} maps the broker keeps"
         return None
 
     def _on_map(self, msg: MapUpdate, key: str) -> None:
@@ -287,6 +293,14 @@ class FusionBroker:
             if aid in self.seqs and self.seqs[aid] <= up_to:
                 self.memory_seqs[aid] = max(self.memory_seqs.get(aid, -1), self.seqs[aid])
 
+    def _memory_records(self):
+        records = memory_records(self.memory)
+        if len(records) > MAX_MEMORY_ENTRIES:
+            # more than any house holds: shared are the first ones, the flood is counted
+            self.rejected["memory entries beyond the limit"] += len(records) - MAX_MEMORY_ENTRIES
+            records = records[:MAX_MEMORY_ENTRIES]
+        return records
+
     def _orders(self, seq: int, contributors: list[int]):
         """The team's decision of step ``seq``, when every contributor's claims are of that step."""
         if any(self.claims.get(a, (-1, None))[0] != seq for a in contributors):
@@ -324,7 +338,7 @@ class FusionBroker:
                         agent_poses={a: self.poses[a] for a in contributors if a in self.poses},
                         contributor_seqs=seqs, complete_seq=complete_seq,
                         goals={a: self.goals[a] for a in contributors if a in self.goals}, orders=orders,
-                        memory=memory_records(self.memory), memory_next_id=self.memory.next_id,
+                        memory=self._memory_records(), memory_next_id=self.memory.next_id,
                         memory_seqs=dict(self.memory_seqs))
 
     def snapshot(self) -> FusedMap | None:
