@@ -168,3 +168,36 @@ def test_holes_and_noise_do_not_break_the_map(tum):
     x, y = smap.frame.cell_to_world(rows, cols)
     assert np.all(np.hypot(x - pose[0], y - pose[1]) <= cfg.mapping.vision_range_m + 0.1)
     assert set(np.unique(smap.grid)) <= {0.0, 1.0}
+
+
+def _agent_map(tum: Tum, frames, with_pitch: bool) -> np.ndarray:
+    """The obstacle map a NavigationAgent builds from the frames, as the gateway hands them over."""
+    from goalvlm.agent import AgentObservation, NavigationAgent
+
+    agent = NavigationAgent(GoalVLMConfig())
+    agent.start_subtask("monitor")
+    for i in frames:
+        depth, rot, t = tum.frame(i)
+        pose, height, pitch, _ = gravity_aligned(rot, t)
+        agent.perceive(AgentObservation(rgb=None, depth=depth, pose=pose, intrinsics=tum.intr, step=i,
+                                        camera_height_m=height, elevation_rad=pitch if with_pitch else None))
+    return agent.map.obstacle_mask()
+
+
+def test_the_agent_maps_real_frames_with_the_pitch_each_observation_carries(tum):
+    cfg = GoalVLMConfig()
+    frames = range(0, len(tum), 4)
+    reference = SemanticMap(cfg)  # an independent 6-DoF back-projection of the same frames
+    for i in frames:
+        depth, rot, t = tum.frame(i)
+        valid = (depth >= cfg.camera.min_depth_m) & (depth <= cfg.camera.max_depth_m)
+        reference.update_points(backproject(depth, tum.intr)[valid] @ rot.T + t, (t[0], t[1]), camera_height_m=t[2])
+    truth = reference.obstacle_mask()
+
+    def iou(mask: np.ndarray) -> float:
+        return float((mask & truth).sum() / (mask | truth).sum())
+
+    assert truth.sum() > 300
+    with_pitch, without = iou(_agent_map(tum, frames, with_pitch=True)), iou(_agent_map(tum, frames, with_pitch=False))
+    assert with_pitch > 0.9  # only the small roll is ignored
+    assert without < 0.5  # a level camera, as configured, puts the desk elsewhere

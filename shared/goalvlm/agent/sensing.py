@@ -50,10 +50,11 @@ class Perception:
         """``blockers(tall)``: the tall cells that may hide the goal; ``refused_here(xy)``: a place where this
         agent gave a goal up for good in this subtask."""
         self.map.update(obs.depth, obs.pose, obs.intrinsics, self._tall_labels(obs),
-                        camera_height_m=obs.camera_height_m)
+                        camera_height_m=obs.camera_height_m, elevation_rad=obs.elevation_rad)
         self.map.mark_visited(obs.pose)
         # the frame's view rays serve both cones of this step: seen free space, and the value-map update
-        rays = self.value_map.view_rays(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m)
+        rays = self.value_map.view_rays(obs.depth, obs.pose, obs.intrinsics, camera_height_m=obs.camera_height_m,
+                                        elevation_rad=obs.elevation_rad)
         self._mark_seen_free_space(obs, rays)
         detections, complete = self._detect(obs, goal)
         verdict = goal.verify(detections, self.cfg.goal)
@@ -64,7 +65,7 @@ class Perception:
         goal_obs = None
         if best is not None:
             goal_obs = self.projector.project(best.mask, obs.depth, obs.pose, obs.intrinsics, blockers(obstacle),
-                                              camera_height_m=obs.camera_height_m,
+                                              camera_height_m=obs.camera_height_m, elevation_rad=obs.elevation_rad,
                                               walls_crossed_only=self.cfg.goal.wall_check_crossed_only)
         if goal_obs is not None and goal_obs.accepted and refused_here(goal_obs.centroid_world):
             goal_obs = dataclasses.replace(goal_obs, rejected_reason=REJECT_ABANDONED)
@@ -96,7 +97,7 @@ class Perception:
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
         """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
         intr = obs.intrinsics
-        h, e = camera_mount(self.cfg.camera, obs.camera_height_m)
+        h, e = camera_mount(self.cfg.camera, obs.camera_height_m, obs.elevation_rad)
         v = (np.arange(intr.height, dtype=np.float32)[:, None] - np.float32(intr.cy)) / np.float32(intr.fz)
         depth = np.nan_to_num(obs.depth, nan=0.0, posinf=0.0)
         height = h + depth * (np.float32(math.sin(e)) - v * np.float32(math.cos(e)))
@@ -159,7 +160,8 @@ class Perception:
             goal_obs = projected.get(id(det))
             if goal_obs is None:
                 goal_obs = self.projector.project(det.mask, obs.depth, obs.pose, obs.intrinsics, obstacle,
-                                                  camera_height_m=obs.camera_height_m)
+                                                  camera_height_m=obs.camera_height_m,
+                                                  elevation_rad=obs.elevation_rad)
             if goal_obs is None or not goal_obs.accepted:
                 continue
             x, y = goal_obs.centroid_world

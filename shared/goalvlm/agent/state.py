@@ -26,7 +26,8 @@ class AgentObservation:
     intrinsics: CameraIntrinsics
     step: int = 0
     ground_truth: GroundTruth | None = None  # only the sim detector reads it
-    camera_height_m: float | None = None
+    camera_height_m: float | None = None  # the camera above the floor (None: the configured height)
+    elevation_rad: float | None = None  # the camera's pitch, positive looks up (None: the configured pitch)
 
 
 @dataclass

@@ -62,7 +62,8 @@ class EpisodeTrace:
 
 def _agent_observation(o) -> AgentObservation:
     return AgentObservation(rgb=o.rgb, depth=o.depth, pose=o.pose, intrinsics=o.intrinsics, step=o.step,
-                            ground_truth=o.ground_truth, camera_height_m=o.camera_height_m)
+                            ground_truth=o.ground_truth, camera_height_m=o.camera_height_m,
+                            elevation_rad=o.elevation_rad)
 
 
 def build_team(cfg: GoalVLMConfig, num_agents: int, seed: int) -> Team:
