@@ -71,6 +71,22 @@ def test_environment_overrides_are_part_of_the_configuration(run_dir, monkeypatc
     assert "env" not in run_options(build_parser().parse_args(args))
 
 
+def test_a_secret_setting_never_reaches_the_run_folder(tmp_path, monkeypatch):
+    from goalvlm.config import GoalVLMConfig
+
+    secret = "sk-do-not-write-me"
+    monkeypatch.setenv("GOALVLM_REASONER__OPENAI_API_KEY", secret)
+    out = tmp_path / "run"
+    assert eval_main(["--split", "val", "--episodes", "1", "--agents", "1", "--workers", "1", "--out", str(out),
+                      "--step-budget", "2", "--max-subtasks", "1", "--quiet", "--trajectory-pictures", "0"]) == 0
+    written = [p for p in out.rglob("*") if p.is_file() and p.suffix in (".json", ".md", ".csv", ".txt")]
+    assert written and not any(secret in p.read_text(errors="replace") for p in written)
+    recorded = json.loads((out / "run_config.json").read_text())
+    assert recorded["env"]["GOALVLM_REASONER__OPENAI_API_KEY"].startswith("redacted:sha256:")
+    cfg = GoalVLMConfig()  # the key is there for the backend, and hidden from every dump
+    assert cfg.reasoner.openai_api_key.get_secret_value() == secret and secret not in str(cfg.model_dump())
+
+
 def test_chains_cut_to_their_first_subtasks_are_another_configuration(tmp_path):
     from goalvlm.evaluation.cli import build_parser, run_options
     from goalvlm.evaluation.report import method_label

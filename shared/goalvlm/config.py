@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 # the names a config may give; the CLIs take their ``choices`` from these (``typing.get_args``)
@@ -313,7 +313,7 @@ class ReasonerConfig(_Section):
     device: str = "auto"
     prompt_version: str = "reasoner_v1"  # goalvlm/prompts/<version>.yaml
     chain_mode: ChainMode = "all"  # all (one model call for the four stages) | chain (one call per stage)
-    openai_api_key: str | None = None
+    openai_api_key: SecretStr | None = None  # never written to a run folder or a log
     # the server (goalvlm serve reasoner)
     host: str = "127.0.0.1"
     port: int = 8102

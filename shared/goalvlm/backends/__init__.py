@@ -68,7 +68,7 @@ def _openai_reasoner(cfg: ReasonerConfig) -> Reasoner:
         base_url=cfg.openai_base_url,
         model=cfg.openai_model,
         timeout_s=cfg.timeout_s,
-        api_key=cfg.openai_api_key,
+        api_key=None if cfg.openai_api_key is None else cfg.openai_api_key.get_secret_value(),
         mode=cfg.chain_mode,
         templates=load_templates(cfg.prompt_version),
     )

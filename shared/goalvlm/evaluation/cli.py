@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import multiprocessing as mp
 import os
 import subprocess
@@ -60,12 +61,24 @@ def git_revision() -> str:
         return "unknown"
 
 
+SECRET_WORDS = ("KEY", "TOKEN", "SECRET", "PASSWORD")
+
+
+def redacted(name: str, value: str) -> str:
+    """A secret setting's value as it may be recorded: a digest (so a resumed run still notices another key),
+    never the value."""
+    last = name.upper().rsplit("__", 1)[-1]
+    if not any(word in last.split("_") for word in SECRET_WORDS):
+        return value
+    return "redacted:sha256:" + hashlib.sha256(value.encode()).hexdigest()[:12]
+
+
 def run_options(args: argparse.Namespace) -> dict[str, Any]:
     """Everything that changes the results; stored in the run folder and checked on resume.
 
     ``GOALVLM_*`` environment settings override the configuration in every worker, so they are part of it:
     recorded (only when there are any: a folder of a run without them resumes as before) and checked."""
-    env = {k: v for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
+    env = {k: redacted(k, v) for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
     if args.max_subtasks is not None and args.max_subtasks < 1:
         raise SystemExit(f"--max-subtasks must be at least 1, got {args.max_subtasks}")
     chain = {"max_subtasks": args.max_subtasks} if args.max_subtasks is not None else {}  # old runs resume as before
