@@ -30,7 +30,7 @@ import time
 from typing import Any
 
 import numpy as np
-from goalvlm.agent import AgentObservation, NavigationAgent, body_kernel
+from goalvlm.agent import AgentObservation, NavigationAgent
 from goalvlm.allocation import SAME_FRONTIER_CELLS, Proposal, allocate_team
 from goalvlm.bus import (
     AliveChange,
@@ -62,7 +62,7 @@ from goalvlm.messages import (
     Observation,
     Task,
 )
-from goalvlm.planning import dilate_mask
+from goalvlm.planning import body_kernel, dilate_mask
 from goalvlm.runtime.exchange import (
     agent_orders,
     held_frontiers,

@@ -648,3 +648,9 @@ __all__ = [
     "geodesic_distance",
     "traversable_map",
 ]
+
+
+def body_kernel(cfg: GoalVLMConfig) -> np.ndarray:
+    """The disc an agent's body covers around its centre cell, with 2 cells to spare for mapping noise."""
+    radius = int(math.ceil(cfg.planning.agent_radius_m / cfg.mapping.resolution_m)) + 2
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))

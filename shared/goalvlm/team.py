@@ -25,12 +25,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from goalvlm.allocation import allocate_team
 from goalvlm.config import CoordinationConfig
 from goalvlm.coordination import fuse_maps
 from goalvlm.geometry import MapFrame
 from goalvlm.goal_projector import ConfirmedGoal
 from goalvlm.mapping import OBSTACLE
 from goalvlm.memory import MemoryEntry, MemoryOp, ObjectMemory
+from goalvlm.planning import body_kernel, dilate_mask
 
 
 @dataclass(frozen=True)
@@ -142,8 +144,6 @@ class Team:
     def __init__(self, agents: list, memory: ObjectMemory | None = None, allocation: str = "greedy") -> None:
         if not agents:
             raise ValueError("a team needs at least one agent")
-        from goalvlm.agent import body_kernel
-
         if memory is not None and any(a.memory is memory for a in agents):
             raise ValueError("each agent works on its own replica of the team memory: pass memory.replica()")
         self.agents = agents
@@ -157,9 +157,6 @@ class Team:
             a.start_subtask(goal_text)
 
     def step(self, observations: list) -> list:
-        from goalvlm.allocation import allocate_team
-        from goalvlm.planning import dilate_mask
-
         if len(observations) != len(self.agents):
             raise ValueError(f"{len(observations)} observations for {len(self.agents)} agents")
         for agent, obs in zip(self.agents, observations, strict=True):

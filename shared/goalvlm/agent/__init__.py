@@ -10,7 +10,7 @@
 Team rules live in ``goalvlm.team``; the agent only claims and follows.
 """
 
-from goalvlm.agent.agent import NavigationAgent, body_kernel
+from goalvlm.agent.agent import NavigationAgent
 from goalvlm.agent.goal import Goal
 from goalvlm.agent.scorers import SCORERS
 from goalvlm.agent.state import AgentObservation, AgentState, FrontierChoice, Mode
@@ -18,4 +18,4 @@ from goalvlm.agent.state import AgentObservation, AgentState, FrontierChoice, Mo
 POLICIES = tuple(SCORERS)
 
 __all__ = ["POLICIES", "SCORERS", "AgentObservation", "AgentState", "FrontierChoice", "Goal", "Mode",
-           "NavigationAgent", "body_kernel"]
+           "NavigationAgent"]

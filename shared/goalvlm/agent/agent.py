@@ -34,18 +34,12 @@ from goalvlm.goal_projector import ConfirmedGoal, GoalProjector
 from goalvlm.mapping import OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import Detector, Reasoner
-from goalvlm.planning import Controller, Planner, dilate_mask
+from goalvlm.planning import Controller, Planner, body_kernel, dilate_mask
 from goalvlm.team import AgentClaims, AgentOrders
 from goalvlm.value_map import ValueMap
 
 _TRAIL_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _BUMP_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
-
-
-def body_kernel(cfg: GoalVLMConfig) -> np.ndarray:
-    """The disc an agent's body covers around its centre cell, with 2 cells to spare for mapping noise."""
-    radius = int(math.ceil(cfg.planning.agent_radius_m / cfg.mapping.resolution_m)) + 2
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 class NavigationAgent:
