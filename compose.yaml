@@ -1,7 +1,8 @@
-# The GoalVLM ground station. See docs/runtime.md.
+# The GoalVLM ground station, on the CPU. See docs/runtime.md.
 #
-#   docker compose --profile sim up --scale agent=2     # simulated mission, two agents
-#   docker compose --profile drones up --scale agent=2  # real drones: one gateway per drone (deploy/env/gateway.env)
+#   docker compose --profile sim up --scale agent=2 --exit-code-from mission   # simulated mission, two agents
+#   docker compose -f compose.yaml -f compose.gpu.yaml --profile drones up --scale agent=2
+#       # real drones: SAM3 and SpaceOM (vLLM) on GPUs, one gateway per drone (deploy/env/gateway.env)
 #
 # Agents are identical replicas: no ports, no container names, no ids -- each claims the lowest free
 # agent id on the bus at start, so `--scale agent=N` needs no edits.
@@ -49,13 +50,6 @@ services:
       timeout: 5s
       retries: 30
       start_period: 120s
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
 
   reasoner:
     <<: *python-service
@@ -70,13 +64,6 @@ services:
       timeout: 5s
       retries: 30
       start_period: 120s
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
 
   fusion:
     <<: *python-service

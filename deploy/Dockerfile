@@ -19,10 +19,11 @@ RUN apt-get update \
 WORKDIR /app
 # torch first, from the chosen index, so nothing else can pull another build
 RUN pip install torch==2.13.0 --index-url "${TORCH_INDEX_URL}"
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY shared ./shared
 COPY services ./services
-RUN pip install -e . \
+# every library at the version the published results were measured with
+RUN pip install -c constraints.txt -e . \
     && useradd --create-home --uid 1000 goalvlm \
     && mkdir -p /app/runs && chown goalvlm /app/runs
 USER goalvlm

@@ -1,6 +1,6 @@
-"""compose.yaml and deploy/ checked without a Docker engine: services, profiles, pinned images, GPU
-reservations, healthchecks, agents that scale without per-replica settings, env files that are valid
-configuration."""
+"""compose.yaml, compose.gpu.yaml and deploy/ checked without a Docker engine: services, profiles, pinned
+images, a CPU-only default with GPUs by override, healthchecks, agents that scale without per-replica
+settings, env files that are valid configuration."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def test_images_are_pinned_and_zenohd_matches_the_python_package(compose):
     assert compose["services"]["zenohd"]["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
     dockerfile = (ROOT / compose["services"]["fusion"]["build"]["dockerfile"]).read_text()
     assert re.search(r"^FROM python:3\.11\.\d+-slim", dockerfile, re.M)
-    assert "torch==2.13.0" in dockerfile
+    assert "torch==2.13.0" in dockerfile and "-c constraints.txt" in dockerfile
 
 
 def test_agents_scale_without_per_replica_settings(compose):
@@ -77,12 +77,31 @@ def test_agents_scale_without_per_replica_settings(compose):
     assert {"detector", "reasoner", "zenohd"} <= set(agent["depends_on"])
 
 
-def test_model_servers_reserve_a_gpu_and_mount_models(compose):
+def _gpus(svc: dict) -> bool:
+    devices = svc.get("deploy", {}).get("resources", {}).get("reservations", {}).get("devices", [])
+    return any("gpu" in d["capabilities"] for d in devices)
+
+
+def test_the_station_runs_on_the_cpu_and_the_gpu_override_adds_sam3_and_vllm(compose):
+    for name, svc in compose["services"].items():
+        assert not _gpus(svc), name  # no NVIDIA runtime needed by default
     for name in ("detector", "reasoner"):
-        svc = compose["services"][name]
-        devices = svc["deploy"]["resources"]["reservations"]["devices"]
-        assert any("gpu" in d["capabilities"] for d in devices), name
-        assert any(_volume(v)[1] == "/models" for v in svc["volumes"]), name
+        assert any(_volume(v)[1] == "/models" for v in compose["services"][name]["volumes"]), name
+    gpu = yaml.safe_load((ROOT / "compose.gpu.yaml").read_text())["services"]
+    assert _gpus(gpu["detector"]) and gpu["detector"]["environment"]["GOALVLM_DETECTOR__BACKEND"] == "sam3"
+    vllm = gpu["vllm"]
+    assert _gpus(vllm) and vllm["ipc"] == "host"
+    assert re.fullmatch(r"vllm/vllm-openai:v\d+\.\d+\.\d+", vllm["image"])  # pinned
+    assert any(v.endswith(":/models:ro") for v in vllm["volumes"])
+    assert "/health" in " ".join(vllm["healthcheck"]["test"])
+    model = vllm["command"][vllm["command"].index("--served-model-name") + 1]
+    reasoner = gpu["reasoner"]
+    assert reasoner["environment"]["GOALVLM_REASONER__OPENAI_BASE_URL"] == "http://vllm:8000/v1"
+    assert reasoner["environment"]["GOALVLM_REASONER__OPENAI_MODEL"] == model
+    assert reasoner["depends_on"]["vllm"]["condition"] == "service_healthy"
+    for name in ("detector", "reasoner"):  # the override's settings are valid configuration
+        assert name in compose["services"]
+        GoalVLMConfig(**{name: {k.split("__", 1)[1].lower(): v for k, v in gpu[name]["environment"].items()}})
 
 
 def test_healthchecks_and_commands(compose):
