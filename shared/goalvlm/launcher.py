@@ -55,6 +55,7 @@ class Service:
     log_path: Path
     ready_file: Path | None = None
     url: str | None = None
+    env: dict[str, str] = field(default_factory=dict)  # what it was started with beside the station's
 
     @property
     def alive(self) -> bool:
@@ -132,9 +133,14 @@ class LocalStation:
             url = f"http://127.0.0.1:{self.detector_port}"
         elif kind == "reasoner":
             url = f"http://127.0.0.1:{self.reasoner_port}"
-        svc = Service(name, kind, popen, log_path, None if url else ready, url)
+        svc = Service(name, kind, popen, log_path, None if url else ready, url, dict(env or {}))
         self.services[name] = svc
         return svc
+
+    def restart(self, name: str) -> Service:
+        """Start a service that exited again, as it was started (its log goes on)."""
+        svc = self.services[name]
+        return self.start(svc.kind, name, svc.env)
 
     def wait_ready(self, svc: Service, timeout_s: float = 120.0) -> None:
         import httpx
@@ -185,6 +191,34 @@ class LocalStation:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class Supervisor:
+    """Restarts a service that died, up to ``max_restarts`` times each: the agents ride out a model server or
+    the broker being away (they degrade and say so), and a restarted agent rejoins the team. The simulator
+    holds the world of the episode, so losing it ends the run, as losing the mission does."""
+
+    FATAL = ("sim",)
+
+    def __init__(self, station: LocalStation, max_restarts: int = 5, stream: Any = sys.stderr) -> None:
+        self.station, self.max_restarts, self.stream = station, max_restarts, stream
+        self.restarts: dict[str, int] = {}
+
+    def check(self) -> str | None:
+        """Restart what died; the reason the run cannot go on, if any."""
+        for name, svc in list(self.station.services.items()):
+            if svc.alive or svc.kind == "mission":
+                continue
+            code = svc.popen.returncode
+            if svc.kind in self.FATAL:
+                return f"{name} died ({code}):\n{svc.log_tail()}"
+            if self.restarts.get(name, 0) >= self.max_restarts:
+                return f"{name} died {self.max_restarts + 1} times, the last ({code}):\n{svc.log_tail()}"
+            self.restarts[name] = self.restarts.get(name, 0) + 1
+            print(f"goalvlm run: {name} exited ({code}): restarting ({self.restarts[name]}/{self.max_restarts})",
+                  file=self.stream, flush=True)
+            self.station.restart(name)
+        return None
 
 
 class Progress:
@@ -307,11 +341,12 @@ def main(argv: list[str] | None = None) -> int:
         start_station(station, args.agents)
         mission_svc = station.start("mission")
         deadline = None if args.timeout is None else time.monotonic() + args.timeout
+        supervisor = Supervisor(station)
         while mission_svc.alive:
-            for name in ("sim", "detector", "reasoner"):
-                if not station.services[name].alive:
-                    print(f"goalvlm run: {name} died:\n{station.services[name].log_tail()}", file=sys.stderr)
-                    return 1
+            fatal = supervisor.check()
+            if fatal is not None:
+                print(f"goalvlm run: {fatal}", file=sys.stderr)
+                return 1
             if deadline is not None and time.monotonic() > deadline:
                 print(f"goalvlm run: timed out after {args.timeout} s", file=sys.stderr)
                 return 1
