@@ -39,6 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Generic
 
 import zenoh
@@ -192,7 +193,9 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 
 
 def make_config(mode: str = "peer", listen: Iterable[str] | None = None,
-                connect: Iterable[str] | None = None) -> zenoh.Config:
+                connect: Iterable[str] | None = None, tls: tuple[str, str, str] | None = None) -> zenoh.Config:
+    """``tls = (ca, certificate, key)`` files: mutual TLS on every ``tls/`` endpoint -- this session shows
+    its certificate and accepts only peers whose certificate the station CA signed."""
     listen, connect = list(listen or []), list(connect or [])
     if mode == "peer":
         # loopback only unless told otherwise; port 0 lets gossip-discovered peers reach us
@@ -211,15 +214,23 @@ def make_config(mode: str = "peer", listen: Iterable[str] | None = None,
     }
     if listen:
         conf["listen"] = {"endpoints": listen}
+    if tls is not None:
+        for path in tls:
+            if not Path(path).is_file():
+                raise ValueError(f"TLS file {path} does not exist")
+        ca, cert, key = (str(Path(p).resolve()) for p in tls)
+        conf["transport"] = {"link": {"tls": {
+            "root_ca_certificate": ca, "enable_mtls": True, "connect_certificate": cert, "connect_private_key": key,
+            "listen_certificate": cert, "listen_private_key": key}}}
     return zenoh.Config.from_json5(json.dumps(conf))
 
 
 def open_session(mode: str = "peer", listen: Iterable[str] | None = None, connect: Iterable[str] | None = None,
-                 connect_timeout_s: float = 10.0) -> zenoh.Session:
+                 connect_timeout_s: float = 10.0, tls: tuple[str, str, str] | None = None) -> zenoh.Session:
     """Open a Zenoh session. A client retries until a router answers or ``connect_timeout_s`` passes
     (compose starts services and the router together); then raises ``ConnectionError``."""
     listen, connect = list(listen or []), list(connect or [])
-    config_args = (mode, listen, connect)
+    config_args = (mode, listen, connect, tls)
     deadline = time.monotonic() + connect_timeout_s
     while True:
         try:
@@ -300,15 +311,15 @@ class Node:
     @classmethod
     def open(cls, mission: str, service: str, node_id: int | str, *, mode: str = "peer",
              listen: Iterable[str] | None = None, connect: Iterable[str] | None = None,
-             connect_timeout_s: float = 10.0) -> Node:
-        session = open_session(mode, listen, connect, connect_timeout_s)
+             connect_timeout_s: float = 10.0, tls: tuple[str, str, str] | None = None) -> Node:
+        session = open_session(mode, listen, connect, connect_timeout_s, tls)
         return cls(session, mission, service, node_id, owns_session=True)
 
     @classmethod
     def from_config(cls, bus_config: Any, service: str, node_id: int | str, connect_timeout_s: float = 10.0) -> Node:
-        """From a ``config.BusConfig`` (mission, mode, connect, listen)."""
+        """From a ``config.BusConfig`` (mission, mode, connect, listen, TLS files)."""
         return cls.open(bus_config.mission, service, node_id, mode=bus_config.mode, listen=bus_config.listen,
-                        connect=bus_config.connect, connect_timeout_s=connect_timeout_s)
+                        connect=bus_config.connect, connect_timeout_s=connect_timeout_s, tls=bus_config.tls)
 
     @property
     def zid(self) -> str:

@@ -12,6 +12,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("goalvlm.bench", "time the hot paths and print one JSON object"),
     "eval": ("goalvlm.evaluation.cli", "evaluate a policy on generated GOAT-style episodes"),
     "run": ("goalvlm.launcher", "start the distributed ground station locally over Zenoh"),
+    "certs": ("goalvlm.certs", "make the station's CA and one certificate per role for mutual TLS on the bus"),
     "serve": ("goalvlm.serve", "start one service: detector | reasoner | agent | fusion | sim | mission | gateway"),
 }
 

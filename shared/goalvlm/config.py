@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 # the names a config may give; the CLIs take their ``choices`` from these (``typing.get_args``)
@@ -334,6 +334,21 @@ class BusConfig(_Section):
     mode: BusMode = "peer"  # peer (loopback, no multicast) | client (connect to zenohd)
     connect: list[str] = Field(default_factory=list)
     listen: list[str] = Field(default_factory=list)
+    # mutual TLS (``goalvlm certs init``): the station CA, this process's certificate and key; all or none
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    @model_validator(mode="after")
+    def _tls_all_or_none(self) -> BusConfig:
+        given = [v is not None for v in (self.tls_ca, self.tls_cert, self.tls_key)]
+        if any(given) and not all(given):
+            raise ValueError("bus.tls_ca, bus.tls_cert and bus.tls_key go together: give all three or none")
+        return self
+
+    @property
+    def tls(self) -> tuple[str, str, str] | None:
+        return None if self.tls_ca is None else (self.tls_ca, self.tls_cert, self.tls_key)
 
 
 class GatewayConfig(_Section):

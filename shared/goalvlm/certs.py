@@ -1,0 +1,123 @@
+"""``goalvlm certs init DIR``: a station certificate authority and one certificate per role and id, for
+mutual TLS on the bus (``BusConfig.tls_*``).
+
+Every process of the station gets its own identity -- ``operator``, ``router``, ``fusion``, ``mission``,
+``sim``, ``agent-<i>``, ``gateway-<i>`` -- as the certificate's common name, signed by the station's CA;
+a session that cannot show such a certificate is not let onto the bus. Keys are written owner-only and
+never overwritten unless asked (``--force``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import ipaddress
+import os
+import sys
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+STATION_ROLES = ("operator", "router", "fusion", "mission", "sim")
+VALID_DAYS = 3 * 365
+
+
+def identities(agents: int, gateways: int) -> list[str]:
+    return [*STATION_ROLES, *(f"agent-{i}" for i in range(agents)), *(f"gateway-{i}" for i in range(gateways))]
+
+
+def _name(common_name: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "GoalVLM station"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+    data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def _write_cert(path: Path, cert: x509.Certificate) -> None:
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def make_ca(now: dt.datetime) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder().subject_name(_name("GoalVLM station CA")).issuer_name(_name("GoalVLM station CA"))
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=VALID_DAYS))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, hashes.SHA256()))
+    return key, cert
+
+
+def make_leaf(identity: str, hosts: list[str], ca_key: ec.EllipticCurvePrivateKey, ca_cert: x509.Certificate,
+              now: dt.datetime) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+    """A certificate for one identity; every session may listen (peers do), so it names the hosts too."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    names: list[x509.GeneralName] = [x509.DNSName(identity), x509.DNSName("localhost")]
+    for host in hosts:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            names.append(x509.DNSName(host))
+    cert = (x509.CertificateBuilder().subject_name(_name(identity)).issuer_name(ca_cert.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=VALID_DAYS))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    return key, cert
+
+
+def init(out: Path, agents: int, gateways: int, hosts: list[str], force: bool = False) -> list[Path]:
+    """Write ``ca.crt`` / ``ca.key`` and ``<identity>.crt`` / ``<identity>.key`` for every identity."""
+    out.mkdir(parents=True, exist_ok=True)
+    wanted = ["ca", *identities(agents, gateways)]
+    existing = [out / f"{n}{ext}" for n in wanted for ext in (".crt", ".key") if (out / f"{n}{ext}").exists()]
+    if existing and not force:
+        raise FileExistsError(f"{existing[0]} exists (and {len(existing) - 1} more): pass --force to replace them")
+    now = dt.datetime.now(dt.UTC)
+    ca_key, ca_cert = make_ca(now)
+    _write_key(out / "ca.key", ca_key)
+    _write_cert(out / "ca.crt", ca_cert)
+    written = [out / "ca.crt", out / "ca.key"]
+    for identity in wanted[1:]:
+        key, cert = make_leaf(identity, hosts, ca_key, ca_cert, now)
+        _write_key(out / f"{identity}.key", key)
+        _write_cert(out / f"{identity}.crt", cert)
+        written += [out / f"{identity}.crt", out / f"{identity}.key"]
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="goalvlm certs", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("init", help="make the station CA and one certificate per role and id")
+    p.add_argument("dir", help="folder for the keys and certificates (keys are written owner-only)")
+    p.add_argument("--agents", type=int, default=2, help="agent identities agent-0 .. agent-N-1 (default 2)")
+    p.add_argument("--gateways", type=int, default=0, help="gateway identities gateway-0 .. (default 0)")
+    p.add_argument("--host", action="append", default=[],
+                   help="a name or address the router is reached at (repeatable; 127.0.0.1 always)")
+    p.add_argument("--force", action="store_true", help="replace existing keys and certificates")
+    args = parser.parse_args(argv)
+    if not (0 <= args.agents <= 64 and 0 <= args.gateways <= 64):
+        parser.error("--agents and --gateways must be between 0 and 64")
+    try:
+        written = init(Path(args.dir), args.agents, args.gateways, ["127.0.0.1", *args.host], args.force)
+    except (OSError, ValueError) as exc:
+        print(f"goalvlm certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"goalvlm certs: wrote {len(written)} files to {args.dir}")
+    return 0

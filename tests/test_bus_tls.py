@@ -1,0 +1,66 @@
+"""Mutual TLS on the bus with certificates from ``goalvlm certs init``: real Zenoh sessions on 127.0.0.1
+(multicast off). A session with a station certificate is heard; one whose certificate another CA signed
+is not let on, and neither is one without TLS."""
+
+from __future__ import annotations
+
+import stat
+import threading
+import time
+
+import pytest
+import zenoh
+from goalvlm.bus import free_tcp_endpoint, make_config
+from goalvlm.certs import init
+from goalvlm.certs import main as certs_main
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _tls(folder, identity):
+    return (str(folder / "ca.crt"), str(folder / f"{identity}.crt"), str(folder / f"{identity}.key"))
+
+
+def test_certs_init_writes_one_identity_per_role_and_keeps_keys_private(tmp_path):
+    assert certs_main(["init", str(tmp_path), "--agents", "2", "--gateways", "1"]) == 0
+    for name in ("ca", "operator", "router", "fusion", "mission", "sim", "agent-0", "agent-1", "gateway-0"):
+        assert (tmp_path / f"{name}.crt").is_file()
+        assert stat.S_IMODE((tmp_path / f"{name}.key").stat().st_mode) == 0o600
+    assert certs_main(["init", str(tmp_path)]) == 2  # never overwritten by accident
+    assert certs_main(["init", str(tmp_path), "--force"]) == 0
+
+
+def _heard(listener_tls, talker_tls, endpoint: str) -> bool:
+    """Whether a put from the talker reaches the listener over ``endpoint``."""
+    got = threading.Event()
+    tls_endpoint = endpoint.replace("tcp/", "tls/")
+    listener = zenoh.open(make_config("peer", [tls_endpoint], [], tls=listener_tls))
+    try:
+        listener.declare_subscriber("goalvlm/tls/test", lambda sample: got.set())
+        try:
+            talker = zenoh.open(make_config("peer", ["tcp/127.0.0.1:0"] if talker_tls is None else
+                                            [free_tcp_endpoint().replace("tcp/", "tls/")],
+                                            [endpoint if talker_tls is None else tls_endpoint], tls=talker_tls))
+        except zenoh.ZError:
+            return False
+        try:
+            deadline = time.monotonic() + 4.0
+            while not got.is_set() and time.monotonic() < deadline:
+                talker.put("goalvlm/tls/test", b"hello")
+                got.wait(0.2)
+        finally:
+            talker.close()
+    finally:
+        listener.close()
+    return got.is_set()
+
+
+def test_only_sessions_with_a_station_certificate_are_heard_over_mutual_tls(tmp_path):
+    station, foreign = tmp_path / "station", tmp_path / "foreign"
+    init(station, agents=1, gateways=0, hosts=["127.0.0.1"])
+    init(foreign, agents=1, gateways=0, hosts=["127.0.0.1"])
+    assert _heard(_tls(station, "fusion"), _tls(station, "agent-0"), free_tcp_endpoint())
+    assert not _heard(_tls(station, "fusion"), _tls(foreign, "agent-0"), free_tcp_endpoint())
+    assert not _heard(_tls(station, "fusion"), None, free_tcp_endpoint())  # plain TCP to a TLS endpoint
+    with pytest.raises(ValueError, match="does not exist"):
+        make_config("peer", tls=(str(station / "ca.crt"), str(station / "nobody.crt"), str(station / "nobody.key")))
