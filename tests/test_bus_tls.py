@@ -64,3 +64,38 @@ def test_only_sessions_with_a_station_certificate_are_heard_over_mutual_tls(tmp_
     assert not _heard(_tls(station, "fusion"), None, free_tcp_endpoint())  # plain TCP to a TLS endpoint
     with pytest.raises(ValueError, match="does not exist"):
         make_config("peer", tls=(str(station / "ca.crt"), str(station / "nobody.crt"), str(station / "nobody.key")))
+
+
+def test_the_router_lets_each_role_put_only_its_own_keys(tmp_path):
+    import json
+
+    from goalvlm.certs import router_config
+
+    folder = tmp_path / "station"
+    init(folder, agents=2, gateways=0, hosts=["127.0.0.1"])
+    endpoint = free_tcp_endpoint().replace("tcp/", "tls/")
+    conf = router_config("m", agents=2, gateways=0, tls_dir=str(folder), listen=endpoint)
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    sessions = {}
+    try:
+        for identity in ("fusion", "mission", "agent-0", "agent-1"):
+            sessions[identity] = zenoh.open(make_config("client", [], [endpoint], tls=_tls(folder, identity)))
+        heard: list[tuple[str, bytes]] = []
+        for key in ("goalvlm/m/agent/*/map", "goalvlm/m/task"):
+            sessions["fusion"].declare_subscriber(key, lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
+        time.sleep(1.0)
+        puts = [("agent-0", "goalvlm/m/agent/0/map", b"own map"), ("agent-0", "goalvlm/m/agent/1/map", b"forged"),
+                ("agent-1", "goalvlm/m/task", b"forged task"), ("mission", "goalvlm/m/task", b"task"),
+                ("agent-1", "goalvlm/m/agent/1/map", b"own map")]
+        for _ in range(3):
+            for who, key, payload in puts:
+                sessions[who].put(key, payload)
+            time.sleep(0.5)
+        got = set(heard)
+        assert ("goalvlm/m/agent/0/map", b"own map") in got and ("goalvlm/m/agent/1/map", b"own map") in got
+        assert ("goalvlm/m/task", b"task") in got
+        assert not {p for p in got if p[1].startswith(b"forged")}  # another agent's key, the mission's task
+    finally:
+        for s in sessions.values():
+            s.close()
+        router.close()

@@ -1,5 +1,5 @@
-"""``goalvlm certs init DIR``: a station certificate authority and one certificate per role and id, for
-mutual TLS on the bus (``BusConfig.tls_*``).
+"""``goalvlm certs init DIR``: a station certificate authority, one certificate per role and id for mutual
+TLS on the bus (``BusConfig.tls_*``), and the router's configuration with access control per role.
 
 Every process of the station gets its own identity -- ``operator``, ``router``, ``fusion``, ``mission``,
 ``sim``, ``agent-<i>``, ``gateway-<i>`` -- as the certificate's common name, signed by the station's CA;
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import ipaddress
+import json
 import os
 import sys
 from pathlib import Path
@@ -110,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gateways", type=int, default=0, help="gateway identities gateway-0 .. (default 0)")
     p.add_argument("--host", action="append", default=[],
                    help="a name or address the router is reached at (repeatable; 127.0.0.1 always)")
+    p.add_argument("--mission", default="station", help="the mission whose keys the router's access control covers")
     p.add_argument("--force", action="store_true", help="replace existing keys and certificates")
     args = parser.parse_args(argv)
     if not (0 <= args.agents <= 64 and 0 <= args.gateways <= 64):
@@ -119,5 +121,67 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         print(f"goalvlm certs: {exc}", file=sys.stderr)
         return 2
-    print(f"goalvlm certs: wrote {len(written)} files to {args.dir}")
+    router = Path(args.dir) / "router.json5"
+    router.write_text(json.dumps(router_config(args.mission, args.agents, args.gateways), indent=2) + "\n")
+    print(f"goalvlm certs: wrote {len(written)} files and {router.name} (mission {args.mission!r}) to {args.dir}")
     return 0
+
+
+# ---------------------------------------------------------------------------------------------- access control
+READ_ASK = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+READ_RECEIVE = ["put", "delete", "reply", "liveliness_token"]
+WRITE = ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
+
+
+def role_keys(identity: str, mission: str) -> list[str]:
+    """The keys ``identity`` may put (and serve, and hold liveliness on): its own, nobody else's."""
+    m = f"goalvlm/{mission}"
+    if identity == "operator":
+        return [f"{m}/**"]
+    if identity.startswith("agent-"):
+        i = identity.removeprefix("agent-")
+        return [f"{m}/agent/{i}/map", f"{m}/agent/{i}/state", f"{m}/agent/{i}/cmd", f"{m}/frontiers/utility/{i}",
+                f"{m}/events", f"{m}/diag/agent/{i}", f"{m}/alive/agent/{i}", f"{m}/claim/agent/{i}/**"]
+    if identity.startswith("gateway-"):
+        i = identity.removeprefix("gateway-")
+        return [f"{m}/agent/{i}/obs", f"{m}/agent/{i}/cmd_result", f"{m}/agent/{i}/vehicle", f"{m}/events",
+                f"{m}/diag/gateway/{i}", f"{m}/alive/gateway/{i}"]
+    own = {"fusion": [f"{m}/map/fused", f"{m}/frontiers/assignment"],
+           "mission": [f"{m}/task", f"{m}/sim/control"],
+           "sim": [f"{m}/agent/*/obs", f"{m}/sim/report"],
+           "router": []}
+    if identity not in own:
+        raise ValueError(f"no role for identity {identity!r}")
+    return [*own[identity], f"{m}/events", f"{m}/diag/{identity}/*", f"{m}/alive/{identity}/*"]
+
+
+def access_control(mission: str, agents: int, gateways: int) -> dict:
+    """The router's ``access_control`` block: default deny; every station identity may subscribe to and
+    query the mission's keys, and put only its role's own (``role_keys``); the subject is the certificate's
+    common name, so a key is bound to the process that holds the matching certificate."""
+    everything = [f"goalvlm/{mission}/**"]
+    rules = [{"id": "read-ask", "permission": "allow", "flows": ["ingress"], "messages": READ_ASK,
+              "key_exprs": everything},
+             {"id": "read-receive", "permission": "allow", "flows": ["egress"], "messages": READ_RECEIVE,
+              "key_exprs": everything}]
+    subjects, policies = [], []
+    for identity in identities(agents, gateways):
+        if identity == "router":
+            continue
+        keys = role_keys(identity, mission)
+        rules.append({"id": f"write-{identity}", "permission": "allow", "flows": ["ingress"], "messages": WRITE,
+                      "key_exprs": keys})
+        subjects.append({"id": identity, "cert_common_names": [identity]})
+        policies.append({"rules": ["read-ask", "read-receive", f"write-{identity}"], "subjects": [identity]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def router_config(mission: str, agents: int, gateways: int, tls_dir: str = "/etc/zenoh/tls",
+                  listen: str = "tls/0.0.0.0:7447") -> dict:
+    """A zenohd configuration: mutual TLS with the station CA and the access control of ``access_control``."""
+    return {"mode": "router", "listen": {"endpoints": [listen]}, "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": f"{tls_dir}/ca.crt",
+                                           "listen_certificate": f"{tls_dir}/router.crt",
+                                           "listen_private_key": f"{tls_dir}/router.key", "enable_mtls": True}}},
+            "access_control": access_control(mission, agents, gateways)}
