@@ -10,12 +10,12 @@ import time
 
 import numpy as np
 import pytest
-from goalvlm.bus import key_map, key_task
+from goalvlm.bus import key_diag, key_map, key_obs, key_task
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import backproject
 from goalvlm.launcher import LocalStation, free_port
 from goalvlm.mapping import OBSTACLE, SemanticMap
-from goalvlm.messages import MapUpdate, Task
+from goalvlm.messages import Event, Intrinsics, MapUpdate, Observation, Task
 from goalvlm.runtime.exchange import apply_update
 
 from tests.test_tum_mapping import Tum
@@ -56,6 +56,12 @@ def test_recorded_frames_reach_the_agent_with_their_pitch_and_map_the_desk(tum_d
         station.hub.publish(key_task(station.mission), Task(episode_id="tum", index=0, num_subtasks=1,
                                                              goal_text="monitor", category="monitor"))
         time.sleep(1.0)  # the agent has its task before the first frame
+        # a schema-valid frame of another size than the station's: dropped and counted, never mapped
+        big = Observation(agent_id=0, seq=0, rgb=np.zeros((480, 640, 3), np.uint8),
+                          depth=np.ones((480, 640), np.float32), pose=(0.0, 0.0, 0.0),
+                          intrinsics=Intrinsics(width=640, height=480, fx=500.0, fz=500.0, cx=320.0, cy=240.0),
+                          camera_height_m=1.2)
+        station.hub.publish(key_obs(station.mission, 0), big)
         station.start("gateway")
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -63,6 +69,8 @@ def test_recorded_frames_reach_the_agent_with_their_pitch_and_map_the_desk(tum_d
                 if len(seqs) >= len(tum) - 2 and 0 in maps:
                     break
             time.sleep(0.5)
+        diag = station.hub.get_one(key_diag(station.mission, "agent", 0), Event, timeout_s=3.0)
+        assert diag is not None and diag.payload["drops"][key_obs(station.mission, 0)] == {"invalid": 1}
     finally:
         station.close()
     with lock:

@@ -400,6 +400,19 @@ class AgentService:
         self.node.publish(key_state(self.node.mission, self.agent_id), msg)
 
     # ------------------------------------------------------------------ loop
+    def _refusal(self, obs: Observation) -> str | None:
+        """Why a schema-valid observation cannot be this agent's frame, if it cannot."""
+        if obs.agent_id != self.agent_id:
+            return f"observation of agent {obs.agent_id} on agent {self.agent_id}'s key"
+        cam = self.cfg.camera
+        if obs.depth.shape != (cam.processed_height, cam.processed_width):
+            return (f"frame {obs.depth.shape[1]}x{obs.depth.shape[0]} is not the station's "
+                    f"{cam.processed_width}x{cam.processed_height}")
+        x, y, _ = obs.pose
+        if not (self.frame.in_bounds(*(int(v) for v in self.frame.world_to_cell(x, y)))):
+            return f"pose ({x:.1f}, {y:.1f}) m lies outside the map"
+        return None
+
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
             self._take_task()
@@ -407,8 +420,11 @@ class AgentService:
             if item is None:
                 continue
             self._take_task()
-            _, obs = item
-            if obs.agent_id != self.agent_id:
+            key, obs = item
+            refusal = self._refusal(obs)
+            if refusal is not None:
+                self.node.drops.count(key, DropReason.INVALID, refusal)
+                log.warning("dropped observation %d: %s", obs.seq, refusal)
                 continue
             if self.policy is None:
                 log.warning("observation %d before any task: not answered", obs.seq)
