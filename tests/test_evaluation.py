@@ -87,6 +87,26 @@ def test_a_secret_setting_never_reaches_the_run_folder(tmp_path, monkeypatch):
     assert cfg.reasoner.openai_api_key.get_secret_value() == secret and secret not in str(cfg.model_dump())
 
 
+@pytest.mark.parametrize("flag, value", [("--step-budget", "0"), ("--agents", "0"), ("--episodes", "-1"),
+                                         ("--max-subtasks", "0"), ("--workers", "x")])
+def test_a_flag_out_of_range_is_refused_before_anything_runs(flag, value, tmp_path, capsys):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        eval_main(["--out", str(out), flag, value])
+    assert exc.value.code == 2 and flag in capsys.readouterr().err and not out.exists()
+
+
+def test_results_are_written_readable_by_others_as_the_umask_allows(run_dir):
+    import os
+    import stat
+
+    out, _ = run_dir
+    mask = os.umask(0o022)
+    os.umask(mask)
+    for name in ("results.json", "run_config.json", "report.md"):
+        assert stat.S_IMODE((out / name).stat().st_mode) == 0o666 & ~mask, name
+
+
 def test_chains_cut_to_their_first_subtasks_are_another_configuration(tmp_path):
     from goalvlm.evaluation.cli import build_parser, run_options
     from goalvlm.evaluation.report import method_label

@@ -263,24 +263,27 @@ class Progress:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from goalvlm.cli_args import int_range, positive_seconds
     from goalvlm.config import PolicyName
 
     p = argparse.ArgumentParser(prog="goalvlm run", description=__doc__.split("\n\n")[0])
-    p.add_argument("--agents", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--first-index", type=int, default=0)
+    p.add_argument("--agents", type=int_range(1, 64), default=2)
+    p.add_argument("--episodes", type=int_range(1, 100_000), default=1)
+    p.add_argument("--first-index", type=int_range(0), default=0)
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
-    p.add_argument("--seed", type=int, default=None, help="episode sampling seed (default: the split's)")
+    p.add_argument("--seed", type=int_range(0), default=None, help="episode sampling seed (default: the split's)")
     p.add_argument("--house", default="default", choices=["default", "small"])
-    p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: the config's, 500)")
-    p.add_argument("--max-subtasks", type=int, default=None, help="play only the first K subtasks of each episode")
+    p.add_argument("--step-budget", type=int_range(1, 100_000), default=None,
+                   help="steps per subtask (default: the config's, 500)")
+    p.add_argument("--max-subtasks", type=int_range(1), default=None,
+                   help="play only the first K subtasks of each episode")
     p.add_argument("--policy", default=None, choices=get_args(PolicyName))
     p.add_argument("--no-memory", action="store_true", help="agents without the object memory (faster start)")
     p.add_argument("--out", default=None, help="run folder (default runs/run-<time>)")
     p.add_argument("--config", default=None, help="YAML config for every service")
     p.add_argument("--mission", default=None, help="Zenoh mission name (default: unique per run)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
-    p.add_argument("--timeout", type=float, default=None, help="abort the run after this many seconds")
+    p.add_argument("--timeout", type=positive_seconds, default=None, help="abort the run after this many seconds")
     return p
 
 
@@ -312,9 +315,6 @@ def start_station(station: LocalStation, num_agents: int, timeout_s: float = 180
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.agents < 1 or args.episodes < 1:
-        print("goalvlm run: --agents and --episodes must be >= 1", file=sys.stderr)
-        return 2
     from goalvlm.config import GoalVLMConfig
     from goalvlm.runtime.settings import check_runtime_environment
 

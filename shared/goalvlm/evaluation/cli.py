@@ -17,6 +17,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, get_args
 
+from goalvlm.cli_args import int_range
 from goalvlm.config import Allocation, DetectorBackend, PolicyName, ReasonerBackend
 from goalvlm.evaluation.environment import current_environment, environment_id, run_environment_ids
 from goalvlm.evaluation.store import RunStore
@@ -26,12 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="goalvlm eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--first", type=int, default=0, help="index of the first episode of the split")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--episodes", type=int_range(1, 100_000), default=50)
+    p.add_argument("--first", type=int_range(0), default=0, help="index of the first episode of the split")
+    p.add_argument("--seed", type=int_range(0), default=None,
                    help="draw episodes from this generator seed instead of the split default")
-    p.add_argument("--agents", type=int, default=2)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--agents", type=int_range(1, 64), default=2)
+    p.add_argument("--workers", type=int_range(1, 256), default=2)
     p.add_argument("--out", required=True)
     p.add_argument("--policy", default="goalvlm", choices=get_args(PolicyName))
     p.add_argument("--no-reasoning", action="store_true", help="ablation: frontier utility from the value map only")
@@ -40,11 +41,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="sim", choices=get_args(DetectorBackend), help="detector backend")
     p.add_argument("--reasoner", default="prior", choices=get_args(ReasonerBackend), help="reasoner backend")
     p.add_argument("--config", default=None, help="YAML config file (environment overrides it)")
-    p.add_argument("--step-budget", type=int, default=None, help="steps per subtask (default: config, 500)")
-    p.add_argument("--max-subtasks", type=int, default=None,
+    p.add_argument("--step-budget", type=int_range(1, 100_000), default=None,
+                   help="steps per subtask (default: config, 500)")
+    p.add_argument("--max-subtasks", type=int_range(1), default=None,
                    help="run only each episode's first N subtasks: more episodes' worth of subtasks played from "
                         "the same start by both sides of an A/B comparison (1: every subtask is paired)")
-    p.add_argument("--trajectory-pictures", type=int, default=3, help="episodes to draw on the map")
+    p.add_argument("--trajectory-pictures", type=int_range(0), default=3, help="episodes to draw on the map")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -79,8 +81,6 @@ def run_options(args: argparse.Namespace) -> dict[str, Any]:
     ``GOALVLM_*`` environment settings override the configuration in every worker, so they are part of it:
     recorded (only when there are any: a folder of a run without them resumes as before) and checked."""
     env = {k: redacted(k, v) for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
-    if args.max_subtasks is not None and args.max_subtasks < 1:
-        raise SystemExit(f"--max-subtasks must be at least 1, got {args.max_subtasks}")
     chain = {"max_subtasks": args.max_subtasks} if args.max_subtasks is not None else {}  # old runs resume as before
     return ({"env": env} if env else {}) | chain | {
         "split": args.split,
@@ -219,9 +219,6 @@ def main(argv: list[str] | None = None) -> int:
 
         return compare_main(argv[1:])
     args = build_parser().parse_args(argv)
-    if args.episodes < 1 or args.agents < 1 or args.workers < 1:
-        print("goalvlm eval: --episodes, --agents and --workers must be >= 1", file=sys.stderr)
-        return 2
     try:
         return evaluate(args)
     except ValueError as exc:
