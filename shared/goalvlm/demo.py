@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
+from typing import get_args
+
+from goalvlm.cli_args import int_range
+from goalvlm.config import PolicyName
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,20 +25,18 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
-    p.add_argument("--index", type=int, default=0, help="episode index in the split")
-    p.add_argument("--agents", type=int, default=2)
-    p.add_argument("--subtasks", type=int, default=3, help="play the first K subtasks")
-    p.add_argument("--step-budget", type=int, default=250)
-    p.add_argument("--policy", default="goalvlm", choices=["goalvlm", "nearest-frontier", "random"])
+    p.add_argument("--index", type=int_range(0, 99_999), default=0, help="episode index in the split")
+    p.add_argument("--agents", type=int_range(1, 64), default=2)
+    p.add_argument("--subtasks", type=int_range(1), default=3, help="play the first K subtasks")
+    p.add_argument("--step-budget", type=int_range(1, 100_000), default=500,
+                   help="steps per subtask (default: the evaluation's, 500)")
+    p.add_argument("--policy", default="goalvlm", choices=get_args(PolicyName))
     p.add_argument("--synthetic", action="store_true", help="the analytic mapper walk (no simulator)")
     args = p.parse_args(argv)
     if args.synthetic:
         from goalvlm.synthetic_demo import main as synthetic_main
 
         return synthetic_main(["--out", args.out])
-    if args.agents < 1 or args.subtasks < 1 or args.step_budget < 1:
-        print("goalvlm demo: --agents, --subtasks and --step-budget must be >= 1", file=sys.stderr)
-        return 2
 
     from goalvlm.evaluation.pictures import draw_episode
     from goalvlm.evaluation.runner import EpisodeTrace, config_for, run_episode

@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+from goalvlm.cli_args import int_range
+
 SERVICES: dict[str, str] = {
     "detector": "services.detector.app",
     "reasoner": "services.reasoner.app",
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="goalvlm serve", description=__doc__.split("\n\n")[0])
     parser.add_argument("service", help=f"one of: {', '.join(SERVICES)}")
     parser.add_argument("--host", default=None, help="bind address (default: the config's, 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=None, help="port (default: the config's)")
+    parser.add_argument("--port", type=int_range(1, 65_535), default=None, help="port (default: the config's)")
     parser.add_argument("--config", default=None, help="YAML config file (environment GOALVLM_* overrides it)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     args = parser.parse_args(argv)
