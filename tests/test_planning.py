@@ -477,27 +477,3 @@ def test_dilate_mask_equals_a_whole_map_dilation():
     with pytest.raises(ValueError, match="bool"):
         dilate_mask(np.zeros((3, 3), np.uint8), disk_kernel(1))
 
-
-def test_step_progress_is_the_field_gain_of_a_straight_step_and_none_when_it_leaves_free_space():
-    free = l_corridor()
-    planner = Planner(CFG, free.shape, windowed=False)
-    assert planner.step_progress((30.5, 30.5), 0.0, 5.0) is None  # nothing planned yet
-    planner.plan(~free, None, (30, 100), (30, 150))
-    step = CFG.planning.forward_step_m / RES
-    along = planner.step_progress((30.5, 100.5), 0.0, step)  # +x, straight down the corridor
-    assert along == pytest.approx(step, abs=1.0)
-    slanted = planner.step_progress((30.5, 100.5), math.radians(40.0), step)
-    assert 0.5 * along < slanted < 0.9 * along  # still nearer, by about cos(40 deg) of a step
-    backwards = planner.step_progress((30.5, 100.5), math.pi, step)
-    assert backwards == pytest.approx(-step, abs=1.0)
-    # into the wall: the corridor is rows 20..39, inflated by the agent radius
-    assert planner.step_progress((30.5, 100.5), math.radians(-90.0), 15.0) is None
-
-
-def test_a_recorded_forward_is_checked_for_a_bump_like_one_the_controller_chose():
-    ctrl = Controller(CFG, (100, 100))
-    pose = (50.5, 50.5)
-    assert ctrl.act(pose, 0.0, (70, 60), at_goal=False).is_turn  # the goal is 63 deg to the left
-    assert ctrl.record_forward(pose, 0.0) == Action.FORWARD
-    assert ctrl.update(pose, 0.0)  # did not move: a bump, cells ahead marked
-    assert ctrl.status.collided and ctrl.collision[50, 55:60].any()

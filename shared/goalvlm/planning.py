@@ -434,26 +434,6 @@ class Planner:
         self.fmm_calls += 1
         return _FieldCache(window, trav, goal_crop, int(np.count_nonzero(goal)), _march(trav, goal_crop))
 
-    def step_progress(self, agent_rc: tuple[float, float], heading: float, step_cells: float) -> float | None:
-        """How much nearer the last plan's goal (cells of the last marched field) one straight step along
-        ``heading`` would bring the agent, or ``None`` when that step leaves the traversable cells of the
-        field (blocked, unknown, outside its window)."""
-        if self._cache is None:
-            return None
-        r0, r1, c0, c1 = self._cache.window
-        here = (int(math.floor(agent_rc[0])) - r0, int(math.floor(agent_rc[1])) - c0)
-        land = (int(math.floor(agent_rc[0] + step_cells * math.sin(heading))) - r0,
-                int(math.floor(agent_rc[1] + step_cells * math.cos(heading))) - c0)
-        h, w = self._cache.distance.shape
-        if not all(0 <= p[0] < h and 0 <= p[1] < w for p in (here, land)):
-            return None
-        d_here, d_land = float(self._cache.distance[here]), float(self._cache.distance[land])
-        if not (math.isfinite(d_here) and math.isfinite(d_land)):
-            return None
-        if not _segment_clear(self._cache.traversable, here, land):
-            return None
-        return d_here - d_land
-
     def distance_field(self) -> tuple[Window, np.ndarray] | None:
         """The last marched field (cells) and its window, for inspection."""
         return None if self._cache is None else (self._cache.window, self._cache.distance)
@@ -581,13 +561,6 @@ class Controller:
         self._last_pose = (float(agent_rc[0]), float(agent_rc[1]), float(heading))
         self._last_action = action
         return action
-
-    def record_forward(self, agent_rc: tuple[float, float], heading: float) -> Action:
-        """Record a step forward the caller chose in place of the turn ``act`` chose (after ``act``), so the
-        next ``update`` checks it for a bump."""
-        self._last_pose = (float(agent_rc[0]), float(agent_rc[1]), float(heading))
-        self._last_action = Action.FORWARD
-        return Action.FORWARD
 
     def bearing(self, agent_rc: tuple[float, float], heading: float, target: tuple[int, int]) -> float:
         d_row = target[0] + 0.5 - agent_rc[0]
