@@ -257,3 +257,15 @@ def test_the_policys_default_prompts_fit_one_detect_request():
 
     # a description goal, its head noun and every landmark: what an agent sends each step
     assert len(PolicyConfig().landmark_vocabulary) + 2 <= MAX_PROMPTS
+
+
+def test_a_detect_request_with_more_instances_than_a_frame_can_show_is_refused():
+    from pydantic import ValidationError
+
+    rgb, gt = _gt_scene()
+    req = api.encode_detect_request(rgb, ["fridge"], 0.4, gt)
+    body = req.model_dump()
+    body["ground_truth"]["instances"] = [{"instance_id": i, "category": f"thing {i}"}
+                                         for i in range(1, api.MAX_INSTANCES + 2)]
+    with pytest.raises(ValidationError, match="at most 1024"):
+        api.DetectRequest.model_validate(body)

@@ -30,6 +30,7 @@ from goalvlm.codec import DecodeError, b64decode, b64decode_image, b64encode_ima
 
 API_VERSION = "v1"
 MAX_PROMPTS = 128  # the goal, its head noun and the default 64-entry landmark vocabulary fit with room
+MAX_INSTANCES = 1024
 MAX_FRONTIERS = 16  # schema bound; a server also enforces its configured K (frontiers.max_candidates)
 
 Text = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=300)]
@@ -81,7 +82,8 @@ class GroundTruthModel(_Model):
     instance_ids_png: ImageB64 = Field(
         description="base64 16-bit single-channel PNG of instance ids as two's-complement int16 "
                     "(0 structure, > 0 instances, < 0 other agents)")
-    instances: list[InstanceModel] = Field(default_factory=list, max_length=32767)
+    # the instances in view: a house holds a few hundred, a frame shows tens (each costs an encoding)
+    instances: list[InstanceModel] = Field(default_factory=list, max_length=MAX_INSTANCES)
     depth_f32: str | None = Field(None, min_length=1, description="base64 of zlib-compressed little-endian "
                                                                  "float32 (H, W) depth in metres (exact)")
     depth_mm_png: ImageB64 | None = Field(None, description="base64 16-bit single-channel PNG, depth in millimetres")
