@@ -103,6 +103,28 @@ def rig(tmp_path):
     r.close()
 
 
+def test_only_the_configured_autopilot_is_the_vehicle_a_spoofer_on_the_link_is_ignored(rig):
+    from pymavlink import mavutil
+
+    port = int(rig.cfg.gateway.mavlink_url.rsplit(":", 1)[1])
+    assert _wait(lambda: rig.link.telemetry.ned is not None, 3.0)
+    spoofer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=42, source_component=1)
+    companion = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=191)
+    try:
+        for _ in range(20):
+            for conn in (spoofer, companion):
+                conn.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0)
+                conn.mav.local_position_ned_send(0, 50.0, 50.0, -3.0, 0.0, 0.0, 0.0)
+            time.sleep(0.02)
+        assert _wait(lambda: rig.link.ignored.get("42/1", 0) >= 30 and rig.link.ignored.get("1/191", 0) >= 30, 3.0)
+        assert (rig.link.target_system, rig.link.target_component) == (1, 1)  # commands still go to the vehicle
+        n, e, _ = rig.link.telemetry.ned
+        assert abs(n) < 10 and abs(e) < 10  # the spoofed 50 m never became the vehicle's position
+    finally:
+        spoofer.close()
+        companion.close()
+
+
 def test_streams_are_requested_and_heartbeats_sent(rig):
     got = rig.sim.received.intervals
     assert _wait(lambda: len(got) == 4, 3.0)

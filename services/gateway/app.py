@@ -413,6 +413,7 @@ def build(cfg: GoalVLMConfig, node: bus.Node | None = None) -> Gateway:
     link = None
     if g.mavlink_url != "none":
         link = MavlinkLink(g.mavlink_url, baud=g.mavlink_baud, source_system=g.source_system,
+                           vehicle_system=g.vehicle_system, vehicle_component=g.vehicle_component,
                            source_component=g.source_component, heartbeat_hz=g.heartbeat_hz,
                            link_timeout_s=g.link_timeout_s).start()
     node = node or bus.Node.from_config(cfg.bus, "gateway", g.agent_id)

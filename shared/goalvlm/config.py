@@ -360,6 +360,8 @@ class GatewayConfig(_Section):
     mavlink_baud: int = 921600
     source_system: int = 255
     source_component: int = 190
+    vehicle_system: int = Field(1, ge=1, le=255)  # the autopilot's MAVLink system id: nothing else is the vehicle
+    vehicle_component: int = Field(1, ge=1, le=255)  # its component id (1: the autopilot)
     heartbeat_hz: float = 1.0
     stream_hz: float = 20.0  # LOCAL_POSITION_NED and ATTITUDE
     link_timeout_s: float = 3.0

@@ -86,12 +86,16 @@ class MavlinkLink:
 
     def __init__(self, url: str, baud: int = 921600, source_system: int = 255,
                  source_component: int = mav.MAV_COMP_ID_MISSIONPLANNER, heartbeat_hz: float = 1.0,
-                 link_timeout_s: float = 3.0, ack_timeout_s: float = 1.5, ack_retries: int = 2):
+                 link_timeout_s: float = 3.0, ack_timeout_s: float = 1.5, ack_retries: int = 2,
+                 vehicle_system: int = 1, vehicle_component: int = mav.MAV_COMP_ID_AUTOPILOT1):
         self.url, self.baud = url, baud
         self.source_system, self.source_component = source_system, source_component
         self.heartbeat_hz, self.link_timeout_s = heartbeat_hz, link_timeout_s
         self.ack_timeout_s, self.ack_retries = ack_timeout_s, ack_retries
-        self.target_system, self.target_component = 1, 1
+        # the one autopilot this link flies: its messages are the vehicle's state and its address is where commands
+        # go; anything else on the link (another vehicle, a companion computer, a spoofer) is counted and ignored
+        self.target_system, self.target_component = int(vehicle_system), int(vehicle_component)
+        self.ignored: dict[str, int] = {}
         self._conn: mavutil.mavfile | None = None
         self._send_lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -205,13 +209,16 @@ class MavlinkLink:
         if kind == "BAD_DATA":
             return
         now = time.monotonic()
-        src_sys = msg.get_srcSystem()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
         with self._state_lock:
+            if source != (self.target_system, self.target_component):
+                who = f"{source[0]}/{source[1]}"
+                self.ignored[who] = self.ignored.get(who, 0) + 1
+                return
             t = self._telemetry
             if kind == "HEARTBEAT":
                 if msg.type == mav.MAV_TYPE_GCS or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
-                    return  # another ground station, not the vehicle
-                self.target_system, self.target_component = src_sys, msg.get_srcComponent()
+                    return  # a ground station speaking with the vehicle's ids: not the vehicle
                 armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 t = replace(t, heartbeat_at=now, armed=armed, mode=COPTER_MODES.get(msg.custom_mode,
                                                                                     f"MODE_{msg.custom_mode}"))
