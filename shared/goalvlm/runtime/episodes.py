@@ -29,8 +29,11 @@ def load_episode(split: str, index: int, num_agents: int, seed: int | None = Non
 
     if house not in HOUSES:
         raise ValueError(f"unknown house size {house!r}; known: {sorted(HOUSES)}")
+    # the evaluator's name for the same episode, so runs of both compare episode by episode
+    name = f"{split}-{index:04d}" if seed is None else f"{split}-s{seed}-{index:04d}"
     if house == "default":
         episode = ep.generate_episode(split, index, num_agents=num_agents, seed=seed)
+        episode.episode_id = name
         return LoadedEpisode(episode, episode.load_scene())
     from goalvlm.sim.house import generate_house
 
@@ -38,5 +41,5 @@ def load_episode(split: str, index: int, num_agents: int, seed: int | None = Non
     scene = generate_house(scene_seed, **HOUSES[house])
     spec = {"generator": ep.HOUSE_GENERATOR, "seed": scene_seed, "options": dict(HOUSES[house])}
     episode = ep.episode_from_scene(scene, split, index, num_agents, seed, scene_spec=spec)
-    episode.episode_id = f"{episode.episode_id}_{house}"
+    episode.episode_id = f"{name}-{house}"
     return LoadedEpisode(episode, scene)
