@@ -137,3 +137,21 @@ def test_the_team_memory_travels_the_bus_and_replicas_are_updated_in_place():
     stale = MemoryOp("reject", entry_id=99)
     fold_memory(team, {1: [memory_op(memory_change(op)) for op in [*replicas[1].take_ops(), stale]]})
     assert team.by_id()[1].rejected and 99 not in team.by_id()
+
+
+def test_the_broker_folds_memory_changes_step_by_step_then_agent_by_agent_up_to_the_complete_step():
+    from goalvlm.memory import MemoryOp, ObjectMemory
+    from goalvlm.team import fold_steps
+
+    class Words:
+        def encode(self, texts):
+            return np.ones((len(texts), 2), np.float32) / math.sqrt(2)
+
+    team = ObjectMemory(Words())
+    add = lambda label, x: MemoryOp("add", label, x, 0.0, 0.9)  # noqa: E731
+    pending = {1: [(4, [add("lamp", 5.0)]), (5, [add("bed", 9.0)])], 0: [(4, [add("sofa", 1.0)])]}
+    folded = fold_steps(team, pending, up_to=4, last_seqs={0: 4, 1: 5})
+    assert [e.label for e in team.entries] == ["sofa", "lamp"]  # step 4: agent 0 first, then agent 1
+    assert folded == {0: 4, 1: 4} and pending == {0: [], 1: [(5, [add("bed", 9.0)])]}  # step 5 waits
+    assert fold_steps(team, pending, up_to=5, last_seqs={0: 5, 1: 5}) == {0: 5, 1: 5}
+    assert [e.label for e in team.entries] == ["sofa", "lamp", "bed"]

@@ -48,7 +48,6 @@ from goalvlm.bus import (
 )
 from goalvlm.config import GoalVLMConfig
 from goalvlm.geometry import MapFrame
-from goalvlm.mapping import OBSTACLE
 from goalvlm.memory import MemoryOp
 from goalvlm.messages import (
     MAX_MEMORY_CHANGES,
@@ -62,7 +61,7 @@ from goalvlm.messages import (
     Observation,
     Task,
 )
-from goalvlm.planning import body_kernel, dilate_mask
+from goalvlm.planning import body_kernel
 from goalvlm.runtime.exchange import (
     agent_orders,
     held_frontiers,
@@ -79,7 +78,7 @@ from goalvlm.runtime.exchange import (
     with_team_channels,
 )
 from goalvlm.runtime.settings import RuntimeSettings
-from goalvlm.team import AgentOrders
+from goalvlm.team import AgentOrders, clear_bodies
 
 from services.common.bus_service import configure_logging, mark_ready, open_node, serve_diag, stop_on_signals
 
@@ -246,12 +245,8 @@ class AgentService:
         folded = fused.memory_seqs.get(self.agent_id)
         if folded is None:
             return
-        memory.adopt_entries(memory_entries(fused.memory), fused.memory_next_id)
         self.unfolded = [(s, op) for s, op in self.unfolded if s > folded]
-        recording, memory.records_ops = memory.records_ops, False
-        for _, op in self.unfolded:
-            memory.apply(op)
-        memory.records_ops = recording
+        memory.rebase(memory_entries(fused.memory), fused.memory_next_id, [op for _, op in self.unfolded])
         self.stats["memory_syncs"] += 1
 
     def _see_team(self, fused: FusedMap | None, view: np.ndarray) -> np.ndarray:
@@ -270,9 +265,7 @@ class AgentService:
             team = bool(self.teammate_trail.any())
         bodies = None
         if team:
-            bodies = dilate_mask(trail, self.body)
-            view = view.copy()
-            view[OBSTACLE][bodies] = 0.0
+            view, bodies = clear_bodies(view, trail, self.body)
         p.see_team(trail, close, bodies)
         return view
 

@@ -71,7 +71,7 @@ from goalvlm.runtime.exchange import (
     proposal_from_message,
 )
 from goalvlm.runtime.settings import RuntimeSettings
-from goalvlm.team import decide, fold_memory
+from goalvlm.team import decide, fold_steps
 
 from services.common.bus_service import (
     configure_logging,
@@ -212,7 +212,6 @@ class FusionBroker:
                 # a broker (re)started mid-episode: the team memory is what the agents' replicas hold
                 self.memory.adopt_entries(memory_entries(msg.memory), 0)
                 self.memory_seqs = {aid: msg.seq}
-                self.memory_seeded = True
             elif msg.memory_changes:
                 self.pending.setdefault(aid, []).append((msg.seq, [memory_op(c) for c in msg.memory_changes]))
             self.memory_seeded = True
@@ -275,23 +274,13 @@ class FusionBroker:
 
     # ------------------------------------------------------------------ the team memory and decision
     def _fold(self, up_to: int, only: int | None = None) -> None:
-        """Fold the memory changes of every step up to ``up_to``, step by step and agent by agent in id order
-        -- the order the in-process team applies them in."""
-        steps = sorted({seq for aid, items in self.pending.items() if only in (None, aid)
-                        for seq, _ in items if seq <= up_to})
-        for seq in steps:
-            batch = {}
-            for aid in sorted(self.pending):
-                if only not in (None, aid):
-                    continue
-                items = self.pending[aid]
-                batch[aid] = [op for s, ops in items if s == seq for op in ops]
-                self.pending[aid] = [(s, ops) for s, ops in items if s != seq]
-                self.memory_seqs[aid] = max(self.memory_seqs.get(aid, -1), seq)
-            fold_memory(self.memory, batch)
-        for aid in self.live if only is None else {only}:
-            if aid in self.seqs and self.seqs[aid] <= up_to:
-                self.memory_seqs[aid] = max(self.memory_seqs.get(aid, -1), self.seqs[aid])
+        """Fold the memory changes of every step up to ``up_to`` (of agent ``only``, when given)."""
+        agents = self.live if only is None else {only}
+        pending = self.pending if only is None else {only: self.pending.get(only, [])}
+        folded = fold_steps(self.memory, pending, up_to, {a: self.seqs[a] for a in agents if a in self.seqs})
+        self.pending.update(pending)
+        for aid, seq in folded.items():
+            self.memory_seqs[aid] = max(self.memory_seqs.get(aid, -1), seq)
 
     def _memory_records(self):
         records = memory_records(self.memory)

@@ -22,6 +22,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from goalvlm import bus
+
 STATION_ROLES = ("operator", "router", "fusion", "mission", "sim")
 VALID_DAYS = 3 * 365
 
@@ -135,31 +137,33 @@ WRITE = ["put", "delete", "declare_queryable", "reply", "liveliness_token"]
 
 def role_keys(identity: str, mission: str) -> list[str]:
     """The keys ``identity`` may put (and serve, and hold liveliness on): its own, nobody else's."""
-    m = f"goalvlm/{mission}"
     if identity == "operator":
-        return [f"{m}/**"]
+        return [bus.key_mission_all(mission)]
+    common = [bus.key_events(mission)]
     if identity.startswith("agent-"):
-        i = identity.removeprefix("agent-")
-        return [f"{m}/agent/{i}/map", f"{m}/agent/{i}/state", f"{m}/agent/{i}/cmd", f"{m}/frontiers/utility/{i}",
-                f"{m}/events", f"{m}/diag/agent/{i}", f"{m}/alive/agent/{i}", f"{m}/claim/agent/{i}/**"]
+        i = int(identity.removeprefix("agent-"))
+        return [bus.key_map(mission, i), bus.key_state(mission, i), bus.key_cmd(mission, i),
+                bus.key_frontier_utilities(mission, i), *common, bus.key_diag(mission, "agent", i),
+                bus.key_alive(mission, "agent", i), bus.key_claim(mission, "agent", i)]
     if identity.startswith("gateway-"):
-        i = identity.removeprefix("gateway-")
-        return [f"{m}/agent/{i}/obs", f"{m}/agent/{i}/cmd_result", f"{m}/agent/{i}/vehicle", f"{m}/events",
-                f"{m}/diag/gateway/{i}", f"{m}/alive/gateway/{i}"]
-    own = {"fusion": [f"{m}/map/fused", f"{m}/frontiers/assignment"],
-           "mission": [f"{m}/task", f"{m}/sim/control"],
-           "sim": [f"{m}/agent/*/obs", f"{m}/sim/report"],
+        i = int(identity.removeprefix("gateway-"))
+        return [bus.key_obs(mission, i), bus.key_cmd_result(mission, i), bus.key_vehicle(mission, i), *common,
+                bus.key_diag(mission, "gateway", i), bus.key_alive(mission, "gateway", i)]
+    own = {"fusion": [bus.key_fused_map(mission), bus.key_assignment(mission)],
+           "mission": [bus.key_task(mission), bus.key_sim_control(mission)],
+           "sim": [bus.key_all_agents(mission, "obs"), bus.key_sim_report(mission)],
            "router": []}
     if identity not in own:
         raise ValueError(f"no role for identity {identity!r}")
-    return [*own[identity], f"{m}/events", f"{m}/diag/{identity}/*", f"{m}/alive/{identity}/*"]
+    # the station's own services are node 0 of their kind
+    return [*own[identity], *common, bus.key_diag(mission, identity, 0), bus.key_alive(mission, identity, 0)]
 
 
 def access_control(mission: str, agents: int, gateways: int) -> dict:
     """The router's ``access_control`` block: default deny; every station identity may subscribe to and
     query the mission's keys, and put only its role's own (``role_keys``); the subject is the certificate's
     common name, so a key is bound to the process that holds the matching certificate."""
-    everything = [f"goalvlm/{mission}/**"]
+    everything = [bus.key_mission_all(mission)]
     rules = [{"id": "read-ask", "permission": "allow", "flows": ["ingress"], "messages": READ_ASK,
               "key_exprs": everything},
              {"id": "read-receive", "permission": "allow", "flows": ["egress"], "messages": READ_RECEIVE,

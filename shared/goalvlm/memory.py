@@ -315,8 +315,15 @@ class ObjectMemory:
             e.embedding = team._embed(e.label)
             team._entries[e.entry_id] = e
         team._next_id = max([int(next_id), *(i + 1 for i in team._entries)])
-        recording, self.records_ops = self.records_ops, False
         self.refresh_from(team)
+
+    def rebase(self, entries: list[MemoryEntry], next_id: int, pending: list[MemoryOp]) -> None:
+        """Hold the team memory ``entries`` with this replica's ``pending`` changes (sent, not yet folded into
+        it) replayed on top; the replay is not recorded again."""
+        self.adopt_entries(entries, next_id)
+        recording, self.records_ops = self.records_ops, False
+        for op in pending:
+            self.apply(op)
         self.records_ops = recording
 
     def note_sighting(self, entry_id: int, agent_id: int) -> None:

@@ -81,6 +81,11 @@ def goal_distance_cells(agent_rc: tuple[float, float], cells: tuple[np.ndarray, 
     return float(np.min(np.hypot(rows + 0.5 - agent_rc[0], cols + 0.5 - agent_rc[1])))
 
 
+def near_any(xy: tuple[float, float], places, radius_m: float) -> bool:
+    """Whether ``xy`` lands in the same place as one of ``places`` (world metres, within ``radius_m``)."""
+    return any(math.hypot(xy[0] - x, xy[1] - y) <= radius_m for x, y in places)
+
+
 def approacher(distances: dict[int, float]) -> int | None:
     """Who walks to a shared target: the agent nearest to it (lowest id on ties); None when nobody can."""
     finite = [(d, aid) for aid, d in distances.items() if math.isfinite(d)]
@@ -96,11 +101,10 @@ def decide(claims: list[AgentClaims], frame: MapFrame, rules: CoordinationConfig
     adopt: dict[int, ConfirmedGoal] = {}
     source = None
     if confirmed:
-        source = max(confirmed, key=lambda c: c.goal.score).agent_id
-        best = next(c.goal for c in confirmed if c.agent_id == source)
-        bx, by = best.centroid_world
+        holder = max(confirmed, key=lambda c: c.goal.score)
+        source, best = holder.agent_id, holder.goal
         for c in team:
-            if c.goal is None and not any(math.hypot(bx - x, by - y) <= same_place_radius_m for x, y in c.gave_up):
+            if c.goal is None and not near_any(best.centroid_world, c.gave_up, same_place_radius_m):
                 adopt[c.agent_id] = best
     goals = {c.agent_id: c.goal or adopt.get(c.agent_id) for c in team}
     distances = {c.agent_id: goal_distance_cells(frame.world_to_rc(c.pose[0], c.pose[1]), goals[c.agent_id].cells)
@@ -123,6 +127,16 @@ def decide(claims: list[AgentClaims], frame: MapFrame, rules: CoordinationConfig
                         hold_memory=frozenset(hold_memory), teammates_exhausted=out)
 
 
+def clear_bodies(grid: np.ndarray, trail: np.ndarray, body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The team's planning map and where agents' bodies have been: agents see each other and map each other's
+    bodies as obstacles, and nothing static can stand within an agent radius of where an agent's centre has
+    been, so those cells are cleared (on a copy)."""
+    bodies = dilate_mask(trail, body)
+    cleared = grid.copy()
+    cleared[OBSTACLE][bodies] = 0.0
+    return cleared, bodies
+
+
 def fold_memory(memory: ObjectMemory, ops: Mapping[int, list[MemoryOp]]) -> set[int]:
     """Apply every agent's memory operations of a step to the team memory, agent by agent in id order (so
     every replica and the broker build the same entries with the same ids); returns the entry ids touched."""
@@ -135,6 +149,27 @@ def fold_memory(memory: ObjectMemory, ops: Mapping[int, list[MemoryOp]]) -> set[
                     memory.note_sighting(entry_id, agent_id)
             touched |= ids
     return touched
+
+
+def fold_steps(memory: ObjectMemory, pending: dict[int, list[tuple[int, list[MemoryOp]]]], up_to: int,
+               last_seqs: Mapping[int, int]) -> dict[int, int]:
+    """Fold the changes agents sent with their updates of every step up to ``up_to`` -- step by step, and in a
+    step agent by agent (``fold_memory``), the order the in-process ``Team`` applies them in. ``pending`` is
+    agent -> [(step, changes)] not folded yet (what is folded leaves it); ``last_seqs`` the latest step each
+    agent reported. Returns, per agent, the step up to which its changes are now in the memory."""
+    folded: dict[int, int] = {}
+    for seq in sorted({seq for items in pending.values() for seq, _ in items if seq <= up_to}):
+        batch = {}
+        for aid in sorted(pending):
+            items = pending[aid]
+            batch[aid] = [op for s, ops in items if s == seq for op in ops]
+            pending[aid] = [(s, ops) for s, ops in items if s != seq]
+            folded[aid] = max(folded.get(aid, -1), seq)
+        fold_memory(memory, batch)
+    for aid, seq in last_seqs.items():
+        if seq <= up_to:
+            folded[aid] = max(folded.get(aid, -1), seq)
+    return folded
 
 
 class Team:
@@ -167,11 +202,7 @@ class Team:
         trail = np.logical_or.reduce([a.trail for a in self.agents])
         bodies = None
         if len(self.agents) > 1:
-            # agents see each other and map each other's bodies as obstacles; nothing static can stand within
-            # an agent radius of where an agent's centre has been, so those cells are cleared
-            bodies = dilate_mask(trail, self._body_kernel)
-            self.fused = self.fused.copy()
-            self.fused[OBSTACLE][bodies] = 0.0
+            self.fused, bodies = clear_bodies(self.fused, trail, self._body_kernel)
         close = np.logical_or.reduce([a.close_seen for a in self.agents])
         first = self.agents[0]
         entries = {} if self.memory is None else self.memory.by_id()

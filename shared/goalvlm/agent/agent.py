@@ -154,9 +154,9 @@ class NavigationAgent:
         self.explore.reset()
         self.leads.reset(self.goal.text)
         self.scan.reset()
+        self.glance.reset()
         # a new target is looked for up close again (what was seen from afar may hold it)
         self.close_seen[:] = False
-        self.approach.progress.reset()
         self.subtask_path_m = 0.0
         if self.leads.choose_lead():
             s.memory_hits += 1

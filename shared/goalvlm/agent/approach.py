@@ -16,7 +16,7 @@ from goalvlm.agent.skills import StepContext, Tick, failed, running
 from goalvlm.agent.state import AgentState, Mode, count
 from goalvlm.goal_projector import ConfirmedGoal, GoalProjector
 from goalvlm.memory import MemoryEntry, ObjectMemory
-from goalvlm.team import goal_distance_cells
+from goalvlm.team import goal_distance_cells, near_any
 
 # a step of the approach counts as progress only when the plan got at least this much shorter
 PROGRESS_M = 0.1
@@ -81,15 +81,16 @@ class ApproachGoal:
         self.anchors = anchors
         self.anchor_looks = 0
         self.abandoned, self.refused = [], []
+        self.progress.reset()  # the approach shared with the leads starts afresh with the subtask
 
     def applicable(self) -> bool:
         return self.projector.confirmed is not None
 
     def gave_up_on(self, goal: ConfirmedGoal, radius_m: float) -> bool:
-        return _near_any(goal.centroid_world, self.abandoned, radius_m)
+        return near_any(goal.centroid_world, self.abandoned, radius_m)
 
     def refused_here(self, xy: tuple[float, float], radius_m: float) -> bool:
-        return _near_any(xy, self.refused, radius_m)
+        return near_any(xy, self.refused, radius_m)
 
     def tick(self, ctx: StepContext) -> Tick:
         confirmed = self.projector.confirmed
@@ -281,7 +282,3 @@ def stop_radius(ctx: StepContext) -> float:
     if ctx.subtask_path_m <= p.early_stop_path_m:
         return max(p.stop_radius_m, p.early_stop_radius_m)
     return p.stop_radius_m
-
-
-def _near_any(xy: tuple[float, float], places: list[tuple[float, float]], radius_m: float) -> bool:
-    return any(math.hypot(xy[0] - x, xy[1] - y) <= radius_m for x, y in places)
