@@ -58,6 +58,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from goalvlm.sim.navigation import NavigationGrid
 from goalvlm.sim.world import add_teammates, place_agents
@@ -74,6 +76,39 @@ TEAMMATE_STREAM = 1  # the random stream of the teammates a team larger than EPI
 NON_TARGET_CATEGORIES = frozenset({"door", "window"})
 HOUSE_GENERATOR = "goalvlm.sim.house"
 NEAR_M = 2.0  # consecutive targets closer than this are drawn 10x less often
+OFF_HOPS_WEIGHT = 0.02  # a world with preferred target hops draws a target outside them this much less often
+
+
+@dataclass(frozen=True)
+class WorldSetting:
+    """A family of houses and episodes: the house generator's options, the house seeds of each split, the
+    chain length and, optionally, how many rooms (doors on the shortest room-to-room path) consecutive
+    targets are preferably apart."""
+
+    name: str
+    house: dict[str, Any]
+    scene_seeds: dict[str, tuple[int, int]]
+    tasks: tuple[int, int] = (MIN_TASKS, MAX_TASKS)
+    target_hops: tuple[int, int] | None = None
+
+    def make_house(self, seed: int):
+        from goalvlm.sim.house import generate_house
+
+        return generate_house(seed, **self.house)
+
+
+WORLDS: dict[str, WorldSetting] = {
+    "default": WorldSetting("default", {}, SPLIT_SCENE_SEEDS),
+    "large": WorldSetting("large", {"layout": "large"},
+                          {"train": (100_000, 110_000), "val": (110_000, 111_000), "test": (111_000, 112_000)},
+                          tasks=(5, 10), target_hops=(3, 5)),
+}
+
+
+def world_setting(name: str) -> WorldSetting:
+    if name not in WORLDS:
+        raise ValueError(f"world must be one of {sorted(WORLDS)}, got {name!r}")
+    return WORLDS[name]
 
 
 @dataclass
@@ -178,7 +213,7 @@ class Episode:
         elif spec.get("generator") == HOUSE_GENERATOR and "seed" in spec:
             from goalvlm.sim.house import generate_house
 
-            scene = generate_house(int(spec["seed"]))
+            scene = generate_house(int(spec["seed"]), **spec.get("options", {}))
         else:
             raise ValueError(f"episode {self.episode_id}: cannot make a scene from {spec!r}")
         expected = spec.get("content_hash")
@@ -197,11 +232,12 @@ class Episode:
                      seed=self.seed if seed is None else seed, start_poses=self.start_poses, **kwargs)
 
 
-def scene_seed(split: str, index: int) -> int:
-    """The house seed of episode ``index`` of ``split`` (ranges in the module doc)."""
-    if split not in SPLIT_SCENE_SEEDS:
-        raise ValueError(f"split must be one of {sorted(SPLIT_SCENE_SEEDS)}, got {split!r}")
-    lo, hi = SPLIT_SCENE_SEEDS[split]
+def scene_seed(split: str, index: int, world: str = "default") -> int:
+    """The house seed of episode ``index`` of ``split`` in ``world`` (ranges in the module doc)."""
+    seeds = world_setting(world).scene_seeds
+    if split not in seeds:
+        raise ValueError(f"split must be one of {sorted(seeds)}, got {split!r}")
+    lo, hi = seeds[split]
     if not 0 <= index < hi - lo:
         raise ValueError(f"split {split} has episodes 0..{hi - lo - 1}, got {index}")
     return lo + int(index)
@@ -225,14 +261,29 @@ def _room_of(inst) -> int:
     return int(getattr(inst, "room_id", -1))
 
 
+def room_hops(scene) -> np.ndarray:
+    """Doorways (doors and open gaps) on the path through fewest of them between every two rooms, indexed
+    by room id (``inf`` where no path joins them)."""
+    n = max((r.room_id for r in scene.rooms), default=0) + 1
+    links = np.zeros((n, n))
+    for d in scene.doors:
+        a, b = d.rooms
+        links[a, b] = links[b, a] = 1.0
+    return shortest_path(csr_matrix(links), directed=False, unweighted=True)
+
+
 def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_tasks: int,
                  start_xy: tuple[float, float] | None = None, start_room: int = -1,
-                 near_start: frozenset[int] = frozenset()) -> list[Task]:
+                 near_start: frozenset[int] = frozenset(),
+                 target_hops: tuple[int, int] | None = None) -> list[Task]:
     """A spread-out chain of ``num_tasks`` subtasks over the reachable instances (see the module doc).
 
     Candidates are weighted down when they share a room with the previous target, when their category
     was already used, and when they are within ``NEAR_M`` of the previous target (or the start); the
-    first task never has an instance in ``near_start`` (already satisfied from the start)."""
+    first task never has an instance in ``near_start`` (already satisfied from the start). With
+    ``target_hops`` ``(lo, hi)``, a candidate whose nearest instance is fewer than ``lo`` or more than ``hi``
+    doorways (``room_hops``) from the previous target's rooms (or the start's) is drawn ``OFF_HOPS_WEIGHT``
+    times as often."""
     if not reachable:
         raise ValueError("no reachable target instance in this scene")
     instances = scene.instances
@@ -248,6 +299,8 @@ def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_task
     used_categories: set[str] = set()
     used_targets: set[tuple[str, tuple[int, ...]]] = set()
     prev_room, prev_target = start_room, None
+    hops = room_hops(scene) if target_hops is not None else None
+    prev_rooms = {start_room} if start_room >= 0 else set()
     prev_points = [np.asarray(start_xy, float)] if start_xy is not None else []
     for position in range(num_tasks):
         kind = KINDS[int(rng.integers(len(KINDS)))]
@@ -271,6 +324,10 @@ def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_task
                     if prev_points and min(float(np.linalg.norm(centre[i] - p)) for i in target
                                            for p in prev_points) < NEAR_M:
                         weight *= 0.1
+                    if hops is not None and prev_rooms:
+                        h = min((hops[a, b] for a in prev_rooms for b in rooms if b >= 0), default=None)
+                        if h is not None and not target_hops[0] <= h <= target_hops[1]:
+                            weight *= OFF_HOPS_WEIGHT
                     room_types = sorted({getattr(instances[i], "room_type", "") for i in target} - {""})
                     candidates.append((weight, Task(k, category, list(target), text, room_types)))
             if candidates:
@@ -289,6 +346,7 @@ def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_task
         used_targets.add((task.kind, tuple(task.instance_ids)))
         prev_target = (task.kind, tuple(task.instance_ids))
         rooms = {_room_of(instances[i]) for i in task.instance_ids}
+        prev_rooms = {r for r in rooms if r >= 0}
         prev_room = rooms.pop() if len(rooms) == 1 else -2  # a category spread over rooms: no preference
         prev_points = [centre[i] for i in task.instance_ids]
     return tasks
@@ -306,8 +364,11 @@ def episode_from_scene(
     step_budget: int = 500,
     agent_radius: float = 0.17,
     with_geodesics: bool = True,
+    world: str = "default",
 ) -> Episode:
-    """Sample one episode in a given scene (the generator's house, a saved scene, a glb)."""
+    """Sample one episode in a given scene (the generator's house, a saved scene, a glb), with ``world``'s
+    chain length and target spacing."""
+    setting = world_setting(world)
     if split not in SPLIT_CODES:
         raise ValueError(f"split must be one of {sorted(SPLIT_CODES)}, got {split!r}")
     if num_agents < 1:
@@ -325,12 +386,13 @@ def episode_from_scene(
     # between N=1 and N=2, and an ablation of the team size would compare different episodes)
     starts = place_agents(nav, EPISODE_TEAM_SIZE, rng, component=component)
     room = scene.room_at(starts[0][0], starts[0][1]) if hasattr(scene, "room_at") else None
-    num_tasks = int(rng.integers(MIN_TASKS, MAX_TASKS + 1))
+    num_tasks = int(rng.integers(setting.tasks[0], setting.tasks[1] + 1))
     # targets that any agent would already satisfy (with some margin) from where it starts
     near_start = frozenset(i for i in reachable for x, y, _ in starts
                            if nav.distance_to_instances(x, y, [i]) <= success_radius_m + 0.5)
     tasks = sample_tasks(scene, sorted(reachable), rng, num_tasks, start_xy=starts[0][:2],
-                         start_room=room.room_id if room else -1, near_start=near_start)
+                         start_room=room.room_id if room else -1, near_start=near_start,
+                         target_hops=setting.target_hops)
     if num_agents <= len(starts):
         starts = starts[:num_agents]
     else:
@@ -344,24 +406,27 @@ def episode_from_scene(
             raise AssertionError("a sampled target is unreachable; the reachability filter is broken")
     spec = dict(scene_spec) if scene_spec is not None else {"seed": getattr(scene, "seed", None)}
     return Episode(
-        episode_id=f"{split}_{int(index):05d}" + ("" if seed is None else f"_s{ep_seed}"), split=split,
+        episode_id=("" if world == "default" else f"{world}_") + f"{split}_{int(index):05d}"
+        + ("" if seed is None else f"_s{ep_seed}"), split=split,
         index=int(index), scene=spec, start_poses=starts, tasks=tasks, seed=ep_seed,
         success_radius_m=success_radius_m, step_budget=step_budget, info=info,
     )
 
 
 def generate_episode(split: str, index: int, num_agents: int = 2, seed: int | None = None,
-                     house: Callable[[int], Any] | None = None, **kwargs) -> Episode:
-    """Episode ``index`` of ``split``: the house of seed ``scene_seed(split, index)``, tasks and starts
-    sampled with ``seed`` (default 0). Same arguments, same episode."""
-    s_seed = scene_seed(split, index)
-    if house is None:
-        from goalvlm.sim.house import generate_house as house
-    scene = house(s_seed)
-    spec = {"generator": HOUSE_GENERATOR, "seed": s_seed}
+                     house: Callable[[int], Any] | None = None, world: str = "default", **kwargs) -> Episode:
+    """Episode ``index`` of ``split`` in ``world``: the house of seed ``scene_seed(split, index, world)``
+    (made by ``house``, default the world's generator), tasks and starts sampled with ``seed`` (default 0).
+    Same arguments, same episode."""
+    setting = world_setting(world)
+    s_seed = scene_seed(split, index, world)
+    scene = (house or setting.make_house)(s_seed)
+    spec: dict[str, Any] = {"generator": HOUSE_GENERATOR, "seed": s_seed}
+    if setting.house:
+        spec["options"] = dict(setting.house)
     if hasattr(scene, "content_hash"):
         spec["content_hash"] = scene.content_hash()
-    return episode_from_scene(scene, split, index, num_agents, seed, scene_spec=spec, **kwargs)
+    return episode_from_scene(scene, split, index, num_agents, seed, scene_spec=spec, world=world, **kwargs)
 
 
 def generate_split(split: str, n: int, num_agents: int = 2, seed: int | None = None, start: int = 0,

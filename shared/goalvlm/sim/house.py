@@ -39,6 +39,9 @@ from goalvlm.sim.scene import Door, ObjectInstance, Room, Scene, Window
 
 PUBLIC = ("living room", "kitchen", "dining room")
 MIN_AREA_M2, MAX_AREA_M2 = 60.0, 250.0
+# the large layout: 12-20 rooms; a footprint that fills most of the 24 m map, about 150-300 m^2 navigable
+LARGE_ROOMS = (12, 20)
+LARGE_MIN_AREA_M2, LARGE_MAX_AREA_M2 = 260.0, 460.0
 DOOR_MIN_WIDTH = 0.9
 DOOR_HEIGHT = (2.03, 2.1)
 WALL_HEIGHT = (2.5, 3.0)
@@ -87,15 +90,20 @@ class _Placed:
     placement: str = ""  # how it was actually placed (a category's "wall" thing may stand on a shelf)
 
 
-def generate_house(seed: int, *, n_rooms: int | None = None, windows: bool = True, furnish: bool = True,
-                   open_plan_prob: float = 0.5, wall_height: float | None = None, wall_thickness: float = 0.12,
-                   max_extent_m: float = 21.6, clutter: float = 1.0) -> Scene:
-    """A furnished house from ``seed``. Options: ``n_rooms`` (4-12, default drawn), ``windows``,
-    ``furnish`` (False: empty shell), ``open_plan_prob`` (chance a public connection is an open gap),
-    ``wall_height`` (2.5-3.0 m, default drawn), ``wall_thickness``, ``max_extent_m`` (house side, at most
-    21.6 so the walls fit in +-11 m), ``clutter`` (scales the probability of every object, 0 = none)."""
-    if n_rooms is not None and not 4 <= int(n_rooms) <= 12:
-        raise ValueError(f"n_rooms must be in [4, 12], got {n_rooms}")
+def generate_house(seed: int, *, layout: str = "default", n_rooms: int | None = None, windows: bool = True,
+                   furnish: bool = True, open_plan_prob: float = 0.5, wall_height: float | None = None,
+                   wall_thickness: float = 0.12, max_extent_m: float = 21.6, clutter: float = 1.0) -> Scene:
+    """A furnished house from ``seed``. Options: ``layout`` ("default": 4-12 rooms around one hallway;
+    "large": 12-20 rooms on branching hallways, see ``LAYOUTS``), ``n_rooms`` (in the layout's range,
+    default drawn), ``windows``, ``furnish`` (False: empty shell), ``open_plan_prob`` (chance a public
+    connection is an open gap), ``wall_height`` (2.5-3.0 m, default drawn), ``wall_thickness``,
+    ``max_extent_m`` (house side, at most 21.6 so the walls fit in +-11 m), ``clutter`` (scales the
+    probability of every object, 0 = none)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {sorted(LAYOUTS)}, got {layout!r}")
+    plan_rooms, lo_rooms, hi_rooms = LAYOUTS[layout]
+    if n_rooms is not None and not lo_rooms <= int(n_rooms) <= hi_rooms:
+        raise ValueError(f"n_rooms of a {layout} house must be in [{lo_rooms}, {hi_rooms}], got {n_rooms}")
     if not 8.0 <= max_extent_m <= 21.6:
         raise ValueError(f"max_extent_m must be in [8, 21.6] (the map is 24 m wide), got {max_extent_m}")
     if wall_height is not None and not WALL_HEIGHT[0] <= wall_height <= WALL_HEIGHT[1]:
@@ -107,7 +115,7 @@ def generate_house(seed: int, *, n_rooms: int | None = None, windows: bool = Tru
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x484F555345])
     height = round(float(wall_height) if wall_height is not None else float(rng.uniform(*WALL_HEIGHT)), 4)
     for _ in range(200):
-        plan = _plan(rng, n_rooms, max_extent_m, wall_thickness)
+        plan = plan_rooms(rng, n_rooms, max_extent_m, wall_thickness)
         if plan is None:
             continue
         doors = _doors(rng, plan, wall_thickness, open_plan_prob)
@@ -251,12 +259,18 @@ def _plan(rng: np.random.Generator, n_rooms: int | None, max_extent: float, t: f
             rooms.append(_PlanRoom("garage", x_end, 0.0, x_end + rng.uniform(3.2, 4.5), d_total))
             x_end = rooms[-1].x1
 
-    width, depth = x_end, d_total
+    return _fit_plan(rng, rooms, x_end, d_total, max_extent, (MIN_AREA_M2, MAX_AREA_M2))
+
+
+def _fit_plan(rng: np.random.Generator, rooms: list[_PlanRoom], width: float, depth: float, max_extent: float,
+              area_range: tuple[float, float]) -> list[_PlanRoom] | None:
+    """The plan scaled into ``area_range`` (each side clamped to ``max_extent``), turned and mirrored at
+    random and centred on the origin; None when a room comes out too narrow or the house too small."""
     area = width * depth
-    s = math.sqrt(float(np.clip(area, MIN_AREA_M2 * 1.02, MAX_AREA_M2 * 0.98)) / area)
+    s = math.sqrt(float(np.clip(area, area_range[0] * 1.02, area_range[1] * 0.98)) / area)
     sx = min(s, max_extent / width)
     sy = min(s, max_extent / depth)
-    if width * sx * depth * sy < MIN_AREA_M2:
+    if width * sx * depth * sy < area_range[0]:
         return None
     swap, fx, fy = rng.random() < 0.5, rng.random() < 0.5, rng.random() < 0.5
     out = []
@@ -276,6 +290,94 @@ def _plan(rng: np.random.Generator, n_rooms: int | None, max_extent: float, t: f
         if min(r.x1 - r.x0, r.y1 - r.y0) < min_side:
             return None
     return out
+
+
+def _bands_of(rng: np.random.Generator, slots: list[list[str]], n_bands: int) -> list[list[tuple[list[str], float]]]:
+    """Slots dealt, widest first, to the shortest of ``n_bands`` bands, each band then shuffled."""
+    bands: list[list[tuple[list[str], float]]] = [[] for _ in range(n_bands)]
+    lengths = [0.0] * n_bands
+    for s_, w in sorted(((s_, rng.uniform(*_SLOT_WIDTH[s_[0]])) for s_ in slots), key=lambda sw: -sw[1]):
+        b = int(np.argmin(lengths))
+        bands[b].append((s_, w))
+        lengths[b] += w
+    for b in bands:
+        rng.shuffle(b)
+    return bands
+
+
+def _band_rooms(rng: np.random.Generator, band: list[tuple[list[str], float]], x0: float, length: float,
+                y0: float, y1: float, hall_above: bool) -> list[_PlanRoom]:
+    """A row of rooms filling ``[x0, x0 + length] x [y0, y1]`` beside a hallway (above it when
+    ``hall_above``); a walk-in closet lies behind its bedroom, on the side away from the hallway."""
+    widths = np.array([w for _, w in band])
+    stretchable = np.array([s_[0] in ("bedroom", "office", "laundry room") for s_, _ in band], dtype=float)
+    if stretchable.sum() == 0:
+        stretchable[:] = 1.0
+    widths = widths + (length - widths.sum()) * stretchable * widths / (stretchable * widths).sum()
+    xs = x0 + np.concatenate([[0.0], np.cumsum(widths)])
+    xs[-1] = x0 + length
+    rooms = []
+    for (s_, _), a, b in zip(band, xs[:-1], xs[1:], strict=True):
+        if len(s_) > 1:
+            c = rng.uniform(1.1, 1.4)
+            if hall_above:
+                rooms += [_PlanRoom("closet", a, y0, b, y0 + c), _PlanRoom(s_[0], a, y0 + c, b, y1)]
+            else:
+                rooms += [_PlanRoom(s_[0], a, y0, b, y1 - c), _PlanRoom("closet", a, y1 - c, b, y1)]
+        else:
+            rooms.append(_PlanRoom(s_[0], a, y0, b, y1))
+    return rooms
+
+
+def _plan_large(rng: np.random.Generator, n_rooms: int | None, max_extent: float,
+                t: float) -> list[_PlanRoom] | None:
+    """A GOAT-scale plan: a column of public rooms (and maybe the garage) along a spine hallway, from which
+    two wing hallways branch, each with a row of private rooms on both sides."""
+    n = int(n_rooms) if n_rooms is not None else int(rng.integers(LARGE_ROOMS[0], LARGE_ROOMS[1] + 1))
+    garage = n >= 15 and rng.random() < 0.4
+    public = ["living room", "kitchen", "dining room"] + (["garage"] if garage else [])
+    k = n - len(public) - 3  # the spine and two wing hallways
+    private = _private_types(rng, k)
+    slots: list[list[str]] = [[t_] for t_ in private if t_ != "closet"]
+    for _ in range(private.count("closet")):
+        host = next((s_ for s_ in slots if s_ == ["bedroom"]), None)
+        if host is not None and rng.random() < 0.75:
+            host.append("closet")
+        else:
+            slots.append(["closet"])
+    rng.shuffle(slots)
+    bands = _bands_of(rng, slots, 4)
+    if any(not b for b in bands):
+        return None
+    hw = rng.uniform(1.3, 1.6)
+    pw = rng.uniform(6.0, 8.0)
+    length = max(sum(w for _, w in b) for b in bands)
+    x0, x_end = pw + hw, pw + hw + length
+    rooms: list[_PlanRoom] = []
+    y = 0.0
+    for wing in range(2):
+        depth_a = max(rng.uniform(3.2, 4.4), 3.9 if any(len(s_) > 1 for s_, _ in bands[2 * wing]) else 0.0)
+        depth_b = max(rng.uniform(3.2, 4.4), 3.9 if any(len(s_) > 1 for s_, _ in bands[2 * wing + 1]) else 0.0)
+        rooms += _band_rooms(rng, bands[2 * wing], x0, length, y, y + depth_a, hall_above=True)
+        rooms.append(_PlanRoom("hallway", x0, y + depth_a, x_end, y + depth_a + hw))
+        rooms += _band_rooms(rng, bands[2 * wing + 1], x0, length, y + depth_a + hw, y + depth_a + hw + depth_b,
+                             hall_above=False)
+        y += depth_a + hw + depth_b
+    d_total = y
+    rooms.append(_PlanRoom("hallway", pw, 0.0, pw + hw, d_total))
+    # the public column: its rooms in a random order along the spine, the living room the largest
+    order = [public[int(i)] for i in rng.permutation(len(public))]
+    share = {"living room": rng.uniform(1.3, 1.7), "kitchen": 1.0, "dining room": rng.uniform(0.8, 1.1),
+             "garage": rng.uniform(0.9, 1.1)}
+    cuts = np.concatenate([[0.0], np.cumsum([share[r] for r in order])])
+    cuts = cuts / cuts[-1] * d_total
+    for r, a, b in zip(order, cuts[:-1], cuts[1:], strict=True):
+        rooms.append(_PlanRoom(r, 0.0, float(a), pw, float(b)))
+    return _fit_plan(rng, rooms, x_end, d_total, max_extent, (LARGE_MIN_AREA_M2, LARGE_MAX_AREA_M2))
+
+
+# layout name -> (floor planner, fewest rooms, most rooms)
+LAYOUTS = {"default": (_plan, 4, 12), "large": (_plan_large, *LARGE_ROOMS)}
 
 
 def _shared_segments(rooms: list[_PlanRoom]) -> dict[tuple[int, int], tuple[str, float, float, float]]:
@@ -315,13 +417,19 @@ def _pair_cost(a: str, b: str) -> float:
     return 6.0
 
 
+def _is_junction(a: _PlanRoom, b: _PlanRoom) -> bool:
+    return a.room_type == b.room_type == "hallway"
+
+
 def _doors(rng: np.random.Generator, rooms: list[_PlanRoom], t: float, open_prob: float) -> list[Door] | None:
     shared = _shared_segments(rooms)
     n = len(rooms)
     margin = t / 2.0 + 0.1
     cost = np.zeros((n, n))
     for (i, j), (_, _, lo, hi) in shared.items():
-        if hi - lo >= DOOR_MIN_WIDTH + 0.05 + 2 * margin:
+        # where hallways branch, the junction is the whole width of the narrower one (an open gap)
+        junction = _is_junction(rooms[i], rooms[j])
+        if hi - lo >= (DOOR_MIN_WIDTH + t if junction else DOOR_MIN_WIDTH + 0.05 + 2 * margin):
             cost[i, j] = _pair_cost(rooms[i].room_type, rooms[j].room_type) + rng.uniform(0.0, 0.3)
     if connected_components(cost + cost.T, directed=False)[0] != 1:
         return None
@@ -336,7 +444,10 @@ def _doors(rng: np.random.Generator, rooms: list[_PlanRoom], t: float, open_prob
         axis, line, lo, hi = shared[(i, j)]
         pair = {rooms[i].room_type, rooms[j].room_type}
         is_public = pair <= set(PUBLIC) and len(pair) == 2
-        if is_public and rng.random() < open_prob:
+        if _is_junction(rooms[i], rooms[j]):
+            width, center = hi - lo - t, (lo + hi) / 2.0
+            kind, dh = "open", 0.0
+        elif is_public and rng.random() < open_prob:
             width = hi - lo - t
             center = (lo + hi) / 2.0
             kind, dh = "open", 0.0
