@@ -219,6 +219,8 @@ class Mission:
                     stop_reason=STOP_CALLED if end.stop_agent is not None else BUDGET_EXHAUSTED,
                     goal_text=task.goal_text, matched_instance=matched, step_budget=budget,
                     extra={"stop_agent": end.stop_agent, "live_agents": end.live_agents, "agent_ids": columns,
+                           # the STOP is the step after the trajectory's last move
+                           "stop_step": positions.shape[0] if end.stop_agent is not None else None,
                            "missing_commands": end.missing_commands, "halted": end.halted},
                 )
                 subtasks.append(result)

@@ -219,13 +219,14 @@ def create_out_dir(out: Path, clear: Iterable[str] = ()) -> None:
 
 
 SPLITS = ("train", "val", "test")  # goalvlm.sim.episodes.SPLIT_SCENE_SEEDS
+WORLD_NAMES = ("default", "large")  # goalvlm.sim.episodes.WORLDS
 
 
-def check_episode_range(split: str, first: int, count: int = 1, flag: str = "--first") -> None:
+def check_episode_range(split: str, first: int, count: int = 1, flag: str = "--first", world: str = "default") -> None:
     """Refuse episode indices the split does not have, before any episode is generated."""
-    from goalvlm.sim.episodes import SPLIT_SCENE_SEEDS
+    from goalvlm.sim.episodes import world_setting
 
-    lo, hi = SPLIT_SCENE_SEEDS[split]
+    lo, hi = world_setting(world).scene_seeds[split]
     size = hi - lo
     if first + count > size:
         last = first + count - 1

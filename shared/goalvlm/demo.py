@@ -22,6 +22,7 @@ from typing import Any, get_args
 
 from goalvlm.cli_args import (
     SPLITS,
+    WORLD_NAMES,
     ArgumentParser,
     CliError,
     check_episode_range,
@@ -43,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="folder for the picture and the JSON files")
     p.add_argument("--overwrite", action="store_true", help="replace what --out holds instead of refusing")
     p.add_argument("--split", default="val", choices=SPLITS, help="episode split")
+    p.add_argument("--world", default="default", choices=WORLD_NAMES, help="houses and episodes (as goalvlm eval's)")
     p.add_argument("--index", type=int_range(0, 99_999), default=0, help="episode index in the split")
     p.add_argument("--agents", type=int_range(1, 64), default=2, help="agents in the team")
     p.add_argument("--subtasks", type=int_range(1), default=3, help="play the first K subtasks")
@@ -100,10 +102,12 @@ def run(args: argparse.Namespace) -> int:
         return rc
     options = {"split": args.split, "index": args.index, "agents": args.agents, "subtasks": args.subtasks,
                "policy": args.policy, "step_budget": args.step_budget}
+    if args.world != "default":  # a folder of a default demo reruns as before
+        options["world"] = args.world
     from goalvlm.evaluation.runner import config_for
 
     cfg = load_config(None, lambda: config_for(options))  # the GOALVLM_ environment applies here too
-    check_episode_range(args.split, args.index, 1, "--index")
+    check_episode_range(args.split, args.index, 1, "--index", world=args.world)
     _prepare(out, options, args.overwrite)
 
     from goalvlm.evaluation.pictures import draw_episode
@@ -111,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     from goalvlm.sim.episodes import generate_episode
 
     t0 = time.perf_counter()
-    episode = generate_episode(args.split, args.index, num_agents=args.agents)
+    episode = generate_episode(args.split, args.index, num_agents=args.agents, world=args.world)
     episode.tasks = episode.tasks[: args.subtasks]
     episode.save(out / "episode.json")
     print(f"episode {episode.episode_id}: {args.agents} agents, {len(episode.tasks)} subtasks:")

@@ -289,7 +289,7 @@ class Progress:
 def build_parser() -> argparse.ArgumentParser:
     from goalvlm.cli_args import SPLITS, ArgumentParser, int_range, mission_name, positive_seconds
     from goalvlm.config import PolicyName
-    from goalvlm.runtime.episodes import HOUSES
+    from goalvlm.runtime.episodes import HOUSES, WORLD_HOUSES
 
     p = ArgumentParser(prog="goalvlm run", description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", type=int_range(1, 64), default=2, help="agent processes in the team")
@@ -297,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-index", type=int_range(0), default=0, help="index of the first episode of the split")
     p.add_argument("--split", default="val", choices=SPLITS, help="episode split")
     p.add_argument("--seed", type=int_range(0), default=None, help="episode sampling seed (default: the split's)")
-    p.add_argument("--house", default="default", choices=list(HOUSES), help="house size (small: short test runs)")
+    p.add_argument("--house", default="default", choices=[*HOUSES, *WORLD_HOUSES],
+                   help="house size (small: short test runs; large: the world of goalvlm eval --world large)")
     p.add_argument("--step-budget", type=int_range(1, 100_000), default=None,
                    help="steps per subtask (default: the config's policy.step_budget, 500)")
     p.add_argument("--max-subtasks", type=int_range(1), default=None,

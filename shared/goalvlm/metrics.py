@@ -339,6 +339,40 @@ def path_overhead(subtasks: Iterable[SubtaskResult]) -> float | None:
     return float(sum(s.path_length for s in scored) / longest) if longest > 0 else None
 
 
+def stop_step(subtask: SubtaskResult) -> int | None:
+    """The step (1-based, STOP counted) at which the subtask's STOP came; None when the budget ended it.
+    Records made before the runners wrote ``extra["stop_step"]`` get the runners' rule: the STOP is the step
+    after the last move."""
+    if subtask.stop_reason != STOP_CALLED:
+        return None
+    return int(subtask.extra.get("stop_step", subtask.steps + 1))
+
+
+def budget_steps(budget: int, every: int = 50) -> list[int]:
+    """The budgets a curve is cut at: every ``every`` steps, and the run's own ``budget``."""
+    if budget < 1 or every < 1:
+        raise ValueError(f"need a budget and a spacing >= 1, got {budget}, {every}")
+    return sorted({*range(every, budget, every), int(budget)})
+
+
+def budget_curve(subtasks: Iterable[SubtaskResult], budgets: Sequence[int]) -> list[dict[str, float]]:
+    """SR and SPL of ``subtasks`` cut at each budget B: a subtask succeeds at B when its successful STOP came
+    within B steps, and scores its SPL then (0 otherwise). The policy never reads the budget, so for a
+    subtask played from a fixed start -- a chain's first -- this is exactly the run a budget of B would have
+    given; for later subtasks it is an approximation (with a shorter budget the team would start them
+    elsewhere)."""
+    items = list(subtasks)
+    steps = [stop_step(s) if s.success else None for s in items]
+    rows = []
+    for b in budgets:
+        ok = [k is not None and k <= b for k in steps]
+        rows.append({"budget": int(b), "n": len(items),
+                     "SR": float(np.mean(ok)) if items else 0.0,
+                     "SPL": float(np.mean([s.spl if o else 0.0 for s, o in zip(items, ok, strict=True)])) if items
+                     else 0.0})
+    return rows
+
+
 def aggregate(
     results: Iterable[EpisodeResult], bootstrap_samples: int = 2000, seed: int = 0, alpha: float = 0.05
 ) -> dict[str, Any]:

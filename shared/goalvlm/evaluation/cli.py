@@ -23,6 +23,7 @@ from typing import Any, get_args
 from goalvlm.cli_args import (
     SECRET_WORDS,
     SPLITS,
+    WORLD_NAMES,
     ArgumentParser,
     CliError,
     check_episode_range,
@@ -40,6 +41,9 @@ from goalvlm.evaluation.store import RUN_ARTEFACTS, RunStore
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="goalvlm eval", description=__doc__)
     p.add_argument("--split", default="val", choices=SPLITS, help="episode split")
+    p.add_argument("--world", default="default", choices=WORLD_NAMES,
+                   help="houses and episodes: default (4-12 rooms, chains of 5-7), large (12-20 rooms on branching "
+                        "hallways, targets 3-5 doorways apart, chains of 5-10)")
     p.add_argument("--episodes", type=int_range(1, 100_000), default=50, help="episodes to run")
     p.add_argument("--first", type=int_range(0), default=0, help="index of the first episode of the split")
     p.add_argument("--seed", type=int_range(0), default=None,
@@ -90,7 +94,8 @@ def run_options(args: argparse.Namespace) -> dict[str, Any]:
     recorded (only when there are any: a folder of a run without them resumes as before) and checked."""
     env = {k: redacted(k, v) for k, v in sorted(os.environ.items()) if k.upper().startswith("GOALVLM_")}
     chain = {"max_subtasks": args.max_subtasks} if args.max_subtasks is not None else {}  # old runs resume as before
-    return ({"env": env} if env else {}) | chain | {
+    world = {"world": args.world} if args.world != "default" else {}
+    return ({"env": env} if env else {}) | chain | world | {
         "split": args.split,
         "seed": args.seed,
         "agents": args.agents,
@@ -164,8 +169,8 @@ def evaluate(args: argparse.Namespace) -> int:
 
     options = run_options(args)
     # the file and the GOALVLM_ environment: refused here, before any worker starts or anything is written
-    load_config(args.config, lambda: config_for(options))
-    check_episode_range(args.split, args.first, args.episodes)
+    cfg = load_config(args.config, lambda: config_for(options))
+    check_episode_range(args.split, args.first, args.episodes, world=args.world)
     store = RunStore(args.out)
     prepare_run_folder(store, options, args.overwrite)
     indices = list(range(args.first, args.first + args.episodes))
@@ -226,7 +231,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from goalvlm.evaluation.report import write_reports
 
     summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
-                            wall_s=time.time() - t0, indices=indices)
+                            wall_s=time.time() - t0, indices=indices, step_budget=cfg.policy.step_budget)
     m = summary["metrics"]
     print(f"SR {m['SR']:.3f}  SPL {m['SPL']:.3f}  DTG {m['DTG']:.2f} m  "
           f"({m['subtasks']} subtasks, {m['episodes']} episodes) -> {store.root / 'report.md'}")
@@ -262,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
         from goalvlm.evaluation.report import compare_main
 
         return compare_main(argv[1:])
+    if argv and argv[0] == "houses":
+        from goalvlm.evaluation.houses import main as houses_main
+
+        return houses_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return evaluate(args)

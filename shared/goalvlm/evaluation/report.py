@@ -12,10 +12,20 @@ from pathlib import Path
 from typing import Any
 
 from goalvlm.evaluation.attribution import FAILURES, failure_counts, failure_lines
+from goalvlm.evaluation.budget import budget_lines, budget_summary, write_budget_figure
 from goalvlm.evaluation.environment import cpu_text, environment_differences, run_environment, run_environment_ids
 from goalvlm.evaluation.oracles import is_oracle
 from goalvlm.evaluation.store import RunStore, atomic_write_json, atomic_write_text
-from goalvlm.metrics import BUDGET_EXHAUSTED, DTG_BANDS, STOP_CALLED, EpisodeResult, aggregate, bootstrap_ci
+from goalvlm.metrics import (
+    BUDGET_EXHAUSTED,
+    DTG_BANDS,
+    STEP_BUDGET,
+    STOP_CALLED,
+    EpisodeResult,
+    aggregate,
+    bootstrap_ci,
+)
+from goalvlm.cli_args import WORLD_NAMES
 
 # a bootstrap over fewer episodes than this resamples too few clusters for its interval to mean much
 MIN_CI_EPISODES = 10
@@ -41,6 +51,9 @@ def method_label(options: dict[str, Any]) -> str:
             flags.append(f"{options['allocation']} allocation")
     if options.get("max_subtasks"):
         flags.append(f"first {options['max_subtasks']} subtasks")
+    world = options.get("world") or options.get("house")  # goalvlm eval's option, the distributed mission's
+    if world in WORLD_NAMES and world != "default":
+        flags.append(f"{world} world")
     flags += [f"{options[part]} {part}" for part in ("detector", "reasoner") if is_oracle(options.get(part))]
     # environment overrides change the method too: a run labelled as the default must be the default
     flags += [f"{k.removeprefix('GOALVLM_')}={v}" for k, v in options.get("env", {}).items()]
@@ -116,9 +129,11 @@ def write_reports(
     revision: str | None = None,
     wall_s: float | None = None,
     indices: list[int] | None = None,
+    step_budget: int | None = None,
 ) -> dict[str, Any]:
     """``revision``: what the episodes ran (default: the code's revision now, for a caller that ran them in
-    this process or its children)."""
+    this process or its children). ``step_budget``: the per-subtask budget the run had (default: the
+    options', else the evaluation's 500)."""
     if revision is None:
         from goalvlm.evaluation.environment import git_revision
 
@@ -148,6 +163,8 @@ def write_reports(
         "metrics": metrics,
         "aggregate": agg,
         "failure_attribution": failure_attribution(records),
+        "budget_curve": budget_summary([s for e in episodes for s in e.subtasks],
+                                       int(step_budget or options.get("step_budget") or STEP_BUDGET)),
         "timing": {"wall_s_this_invocation": wall_s, "episode_compute_s": compute_s,
                    "agent_steps": steps_total,
                    "agent_steps_per_s_per_worker": steps_total / compute_s if compute_s else None},
@@ -175,6 +192,8 @@ def write_reports(
     pos = agg["by_position"]
     _save(line_chart_figure([p["position"] for p in pos], [p["SR"] for p in pos], [p["n"] for p in pos],
                             f"SR by subtask position ({method_label(options)})"), figures / "sr_by_position.png")
+    write_budget_figure(summary["budget_curve"], figures / "sr_spl_by_budget.png",
+                        f"SR and SPL against the step budget ({method_label(options)})")
     atomic_write_text(store.root / "report.md", render_markdown(summary, records))
     return summary
 
@@ -217,7 +236,8 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     m = summary["metrics"]
     out = [f"# Evaluation: {summary['method']}", ""]
     o = summary["options"]
-    out += [f"split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, detector `{o['detector']}`, "
+    world = f"world `{o['world']}`, " if o.get("world") else ""
+    out += [f"{world}split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, detector `{o['detector']}`, "
             f"reasoner `{o['reasoner']}`, allocation `{o['allocation']}`, git `{summary['git_revision']}`", ""]
     oracles = [f"{o[part]} {part}" for part in ("detector", "reasoner") if is_oracle(o.get(part))]
     if oracles:
@@ -261,6 +281,7 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
             "| position | n | SR | SPL |", "|---|---|---|---|"]
     for p in agg["by_position"]:
         out.append(f"| {p['position'] + 1} | {p['n']} | {_fmt(p['SR'])} | {_fmt(p['SPL'])} |")
+    out += [""] + budget_lines(summary.get("budget_curve"), "figures/sr_spl_by_budget.png")
     pictures = [r for r in records if r.get("trajectory_picture")]
     if pictures:
         out += ["", "## Trajectories", ""]

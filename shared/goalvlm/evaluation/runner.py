@@ -33,8 +33,12 @@ SIGHT_MIN_PIXELS = 40
 
 
 def episode_id_for(options: dict[str, Any], index: int) -> str:
+    """The episode's name in the run folder; a world other than the default is named, so that a paired
+    comparison never pairs episodes of different worlds (the distributed runtime names them alike)."""
     seed = options.get("seed")
-    return f"{options['split']}-{index:04d}" if seed is None else f"{options['split']}-s{seed}-{index:04d}"
+    name = f"{options['split']}-{index:04d}" if seed is None else f"{options['split']}-s{seed}-{index:04d}"
+    world = options.get("world", "default")
+    return name if world == "default" else f"{name}-{world}"
 
 
 def config_for(options: dict[str, Any]) -> GoalVLMConfig:
@@ -222,6 +226,7 @@ def run_episode(episode, cfg: GoalVLMConfig, episode_id: str | None = None,
             matched_instance=matched, step_budget=budget,
             extra={
                 "stop_agent": stopper,
+                "stop_step": step if stopper is not None else None,
                 "stop_why": states[stopper].why if stopper is not None else "",
                 "goal_source": states[stopper].goal_source if stopper is not None else None,
                 "degraded": sorted({k for s in states for k in s.degraded}),
@@ -317,19 +322,21 @@ def _nearest_instance(world, agent_id: int, targets: list[int]) -> int | None:
 
 
 def load_episode(options: dict[str, Any], index: int):
-    """Episode ``index`` of ``options["split"]`` (cut to ``max_subtasks``) and its house, generated once."""
-    from goalvlm.sim.episodes import generate_episode
-    from goalvlm.sim.house import generate_house
+    """Episode ``index`` of ``options["split"]`` in ``options["world"]`` (cut to ``max_subtasks``) and its
+    house, generated once."""
+    from goalvlm.sim.episodes import generate_episode, world_setting
 
+    world = options.get("world", "default")
+    setting = world_setting(world)
     houses: dict[int, Any] = {}
 
     def house(seed: int):
         if seed not in houses:
-            houses[seed] = generate_house(seed)
+            houses[seed] = setting.make_house(seed)
         return houses[seed]
 
     episode = generate_episode(options["split"], index, num_agents=int(options["agents"]), seed=options.get("seed"),
-                               house=house)
+                               house=house, world=world)
     if options.get("max_subtasks"):
         episode = dataclasses.replace(episode, tasks=list(episode.tasks)[: int(options["max_subtasks"])])
     return episode, next(iter(houses.values()))

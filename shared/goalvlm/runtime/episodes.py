@@ -11,6 +11,8 @@ HOUSES: dict[str, dict[str, Any]] = {
     "default": {},
     "small": {"n_rooms": 4, "max_extent_m": 12.0},  # short end-to-end runs and tests
 }
+# whole worlds of goalvlm.sim.episodes.WORLDS (their own houses, seeds and chains), as goalvlm eval --world plays them
+WORLD_HOUSES = ("large",)
 
 
 @dataclass
@@ -27,13 +29,14 @@ def load_episode(split: str, index: int, num_agents: int, seed: int | None = Non
                  house: str = "default") -> LoadedEpisode:
     from goalvlm.sim import episodes as ep
 
-    if house not in HOUSES:
-        raise ValueError(f"unknown house size {house!r}; known: {sorted(HOUSES)}")
+    if house not in HOUSES and house not in WORLD_HOUSES:
+        raise ValueError(f"unknown house size {house!r}; known: {sorted([*HOUSES, *WORLD_HOUSES])}")
     # the evaluator's name for the same episode, so runs of both compare episode by episode
     name = f"{split}-{index:04d}" if seed is None else f"{split}-s{seed}-{index:04d}"
-    if house == "default":
-        episode = ep.generate_episode(split, index, num_agents=num_agents, seed=seed)
-        episode.episode_id = name
+    if house == "default" or house in WORLD_HOUSES:
+        world = "default" if house == "default" else house
+        episode = ep.generate_episode(split, index, num_agents=num_agents, seed=seed, world=world)
+        episode.episode_id = name if house == "default" else f"{name}-{house}"
         return LoadedEpisode(episode, episode.load_scene())
     from goalvlm.sim.house import generate_house
 

@@ -39,7 +39,7 @@ class RuntimeSettings(BaseSettings):
     episodes: int = Field(default=1, ge=1)
     first_index: int = Field(default=0, ge=0)
     seed: int | None = None
-    house: str = "default"  # default | small (goalvlm.runtime.episodes.HOUSES)
+    house: str = "default"  # default | small | large (goalvlm.runtime.episodes.HOUSES, WORLD_HOUSES)
     max_subtasks: int | None = Field(default=None, ge=1)  # cut every episode's chain (short runs, tests)
     out: str = "runs/station"
     agent_wait_s: float = Field(default=120.0, gt=0)  # wait for the agents and the sim at the start
