@@ -243,6 +243,27 @@ def scene_seed(split: str, index: int, world: str = "default") -> int:
     return lo + int(index)
 
 
+def room_raster(scene, nav: NavigationGrid) -> np.ndarray:
+    """The room id of every cell of ``nav``'s grid (0 outside every room)."""
+    raster = np.zeros(nav.shape, np.int32)
+    for room in scene.rooms:
+        x0, y0, x1, y1 = room.bounds
+        r0, c0 = nav.to_cell(x0, y0)
+        r1, c1 = nav.to_cell(x1, y1)
+        raster[max(r0, 0):r1 + 1, max(c0, 0):c1 + 1] = room.room_id
+    return raster
+
+
+def success_rooms(scene, nav: NavigationGrid, component: int, instance_ids: list[int],
+                  radius: float) -> dict[int, set[int]]:
+    """instance id -> the rooms its success region reaches (in ``component``): where a team can stand to
+    find it, a room beyond a wall included when the region reaches through it."""
+    raster = room_raster(scene, nav)
+    in_component = nav.components == component
+    return {i: {int(r) for r in np.unique(raster[nav.success_region([i], radius) & in_component])} - {0}
+            for i in instance_ids}
+
+
 def _reachable_targets(scene, nav: NavigationGrid, component: int, radius: float) -> dict[int, int]:
     """instance id -> number of success-region cells in ``component`` (only instances with some)."""
     out = {}
@@ -275,15 +296,17 @@ def room_hops(scene) -> np.ndarray:
 def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_tasks: int,
                  start_xy: tuple[float, float] | None = None, start_room: int = -1,
                  near_start: frozenset[int] = frozenset(),
-                 target_hops: tuple[int, int] | None = None) -> list[Task]:
+                 target_hops: tuple[int, int] | None = None,
+                 reach_rooms: dict[int, set[int]] | None = None) -> list[Task]:
     """A spread-out chain of ``num_tasks`` subtasks over the reachable instances (see the module doc).
 
     Candidates are weighted down when they share a room with the previous target, when their category
     was already used, and when they are within ``NEAR_M`` of the previous target (or the start); the
     first task never has an instance in ``near_start`` (already satisfied from the start). With
-    ``target_hops`` ``(lo, hi)``, a candidate whose nearest instance is fewer than ``lo`` or more than ``hi``
-    doorways (``room_hops``) from the previous target's rooms (or the start's) is drawn ``OFF_HOPS_WEIGHT``
-    times as often."""
+    ``target_hops`` ``(lo, hi)``, a candidate is drawn ``OFF_HOPS_WEIGHT`` times as often when some room its
+    success region reaches (``reach_rooms``, default the instances' own rooms) is fewer than ``lo``, or
+    every such room more than ``hi``, doorways (``room_hops``) from the previous target's rooms (or the
+    start's)."""
     if not reachable:
         raise ValueError("no reachable target instance in this scene")
     instances = scene.instances
@@ -325,7 +348,8 @@ def sample_tasks(scene, reachable: list[int], rng: np.random.Generator, num_task
                                            for p in prev_points) < NEAR_M:
                         weight *= 0.1
                     if hops is not None and prev_rooms:
-                        h = min((hops[a, b] for a in prev_rooms for b in rooms if b >= 0), default=None)
+                        near = set().union(*(reach_rooms.get(i, set()) for i in target)) if reach_rooms else rooms
+                        h = min((hops[a, b] for a in prev_rooms for b in near if b >= 0), default=None)
                         if h is not None and not target_hops[0] <= h <= target_hops[1]:
                             weight *= OFF_HOPS_WEIGHT
                     room_types = sorted({getattr(instances[i], "room_type", "") for i in target} - {""})
@@ -390,9 +414,11 @@ def episode_from_scene(
     # targets that any agent would already satisfy (with some margin) from where it starts
     near_start = frozenset(i for i in reachable for x, y, _ in starts
                            if nav.distance_to_instances(x, y, [i]) <= success_radius_m + 0.5)
+    reach_rooms = (success_rooms(scene, nav, component, sorted(reachable), success_radius_m)
+                   if setting.target_hops is not None else None)
     tasks = sample_tasks(scene, sorted(reachable), rng, num_tasks, start_xy=starts[0][:2],
                          start_room=room.room_id if room else -1, near_start=near_start,
-                         target_hops=setting.target_hops)
+                         target_hops=setting.target_hops, reach_rooms=reach_rooms)
     if num_agents <= len(starts):
         starts = starts[:num_agents]
     else:
