@@ -96,7 +96,7 @@ def test_worlds_and_splits_never_share_a_house():
     for (_, hi), (lo, _) in zip(ranges, ranges[1:], strict=False):
         assert hi <= lo
     assert scene_seed("val", 0, "large") == WORLDS["large"].scene_seeds["val"][0] != scene_seed("val", 0)
-    assert WORLD_NAMES == tuple(WORLDS)
+    assert tuple(WORLDS) == WORLD_NAMES
 
 
 def test_bad_world_and_layout_names_are_refused():

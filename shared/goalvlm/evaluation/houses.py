@@ -16,7 +16,6 @@ The first leg is reported apart: later legs of a real run start wherever the tea
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
@@ -118,7 +117,8 @@ def summary_table(result: dict[str, Any]) -> str:
                  (f"{label}: rooms away (door graph)", s[name]["room_hops"])]
     last = result["first"] + s["episodes"] - 1
     lines = [f"world {result['world']}, {result['split']} {result['first']}-{last} ({s['episodes']} episodes, "
-             f"{s['subtasks']} subtasks)", "", "| | mean | min | p10 | median | p90 | max |", "|---|---|---|---|---|---|---|"]
+             f"{s['subtasks']} subtasks)", "", "| | mean | min | p10 | median | p90 | max |",
+             "|---|---|---|---|---|---|---|"]
     for label, d in rows:
         lines.append(f"| {label} | " + " | ".join(f"{d[k]:.2f}" for k in ("mean", "min", "p10", "median", "p90", "max"))
                      + " |")

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from goalvlm.cli_args import WORLD_NAMES
 from goalvlm.evaluation.attribution import FAILURES, failure_counts, failure_lines
 from goalvlm.evaluation.budget import budget_lines, budget_summary, write_budget_figure
 from goalvlm.evaluation.environment import cpu_text, environment_differences, run_environment, run_environment_ids
@@ -25,7 +26,6 @@ from goalvlm.metrics import (
     aggregate,
     bootstrap_ci,
 )
-from goalvlm.cli_args import WORLD_NAMES
 
 # a bootstrap over fewer episodes than this resamples too few clusters for its interval to mean much
 MIN_CI_EPISODES = 10
@@ -237,8 +237,9 @@ def render_markdown(summary: dict[str, Any], records: list[dict[str, Any]]) -> s
     out = [f"# Evaluation: {summary['method']}", ""]
     o = summary["options"]
     world = f"world `{o['world']}`, " if o.get("world") else ""
-    out += [f"{world}split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, detector `{o['detector']}`, "
-            f"reasoner `{o['reasoner']}`, allocation `{o['allocation']}`, git `{summary['git_revision']}`", ""]
+    out += [f"{world}split `{o['split']}`, {m['episodes']} episodes, {m['subtasks']} subtasks, "
+            f"detector `{o['detector']}`, reasoner `{o['reasoner']}`, allocation `{o['allocation']}`, "
+            f"git `{summary['git_revision']}`", ""]
     oracles = [f"{o[part]} {part}" for part in ("detector", "reasoner") if is_oracle(o.get(part))]
     if oracles:
         verb = "reads" if len(oracles) == 1 else "read"
