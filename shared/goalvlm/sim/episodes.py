@@ -11,8 +11,13 @@ val       10 000 - 10 999      1 000
 test      11 000 - 11 999      1 000
 ========  ===================  ==========
 
-An episode is a chain of 5-7 subtasks, each ended by the agent's STOP, in one house, with start poses
-for ``N`` agents a metre or so from each other. A subtask is either
+That is the ``"default"`` world. ``WORLDS`` holds the others: the ``"large"`` world's houses are the
+generator's large layout (12-20 rooms on branching hallways) from seeds 100 000 - 109 999 (train),
+110 000 - 110 999 (val) and 111 000 - 111 999 (test), its chains 5-10 subtasks long, each target drawn
+3-5 doorways from the previous one (``sample_tasks``' ``target_hops``).
+
+An episode is a chain of 5-7 subtasks (default world), each ended by the agent's STOP, in one house, with
+start poses for ``N`` agents a metre or so from each other. A subtask is either
 
 * ``"object"``: a category ("refrigerator"); **any** instance of it counts, ``instance_ids`` lists all of
   them that are reachable from the start;
@@ -32,6 +37,7 @@ JSON schema (``Episode.to_json``; close to GOAT-Bench's, with poses in the world
       "episode_id": "val_00012",
       "split": "val", "index": 12, "seed": 0,                   # seed: the episode-sampling seed
       "scene": {"generator": "goalvlm.sim.house", "seed": 10012, "content_hash": "<sha256>"},
+                # a world's house options too: "options": {"layout": "large"}
                 # or {"path": "<Scene.save folder>"} or {"glb": "<file.glb>", "metadata": "<side.json>"}
       "num_agents": 2,
       "start_poses": [{"agent_id": 0, "position": [x, y, 0.0], "heading_rad": theta}, ...],

@@ -15,6 +15,11 @@ onto the hallway, closets onto bedrooms, the garage onto the hallway or kitchen 
 openings between public rooms; some public connections become open-plan gaps (the wall removed).
 Windows (and glass patio doors) are cut into exterior walls with a glass pane object in the hole.
 
+The ``"large"`` layout (12-20 rooms, scaled into 260-460 m^2 within the same 21.6 m) puts the public
+rooms (and maybe the garage) in a column along a spine hallway; two wing hallways branch off the spine,
+each with a row of private rooms on both sides. Where two hallways meet the junction is an open gap of
+the narrower one's width.
+
 Furnishing. Per room, categories are drawn by room affinity (:mod:`goalvlm.sim.categories`), placed
 large first against walls / in corners / free on the floor, with their companions (chairs around a
 dining table, nightstands beside a bed, a mirror above a sink); then wall-mounted things, ceiling lights
