@@ -46,6 +46,10 @@ BAD_INPUTS: list[tuple[list[str], dict[str, str]]] = [
     (["eval", "--out", "{full}"], {}),
     (["eval", "--out", "{out}", "--first", "999", "--episodes", "2"], {}),
     (["eval", "compare", "{out}"], {}),
+    (["eval", "--out", "{out}", "--world", "huge"], {}),
+    (["eval", "houses", "--world", "huge"], {}),
+    (["eval", "houses", "--first", "999", "--episodes", "2"], {}),
+    (["eval", "houses", "--json", "{tmp}"], {}),
     (["demo", "--out", "{out}", "--index", "99999"], {}),
     (["demo", "--out", "{out}", "--split", "nosuch"], {}),
     (["demo", "--out", "{out}", "--agents", "0"], {}),
@@ -126,7 +130,7 @@ def test_version_is_the_installed_distributions():
     assert proc.returncode == 0 and proc.stdout.strip() == f"goalvlm {metadata.version('goalvlm')}"
 
 
-@pytest.mark.parametrize("command", [*COMMANDS, "eval compare", "certs init"])
+@pytest.mark.parametrize("command", [*COMMANDS, "eval compare", "eval houses", "certs init"])
 def test_every_command_has_help(command):
     proc = _goalvlm(*command.split(), "--help")
     assert proc.returncode == 0 and proc.stdout.startswith(f"usage: goalvlm {command}"), proc.stdout + proc.stderr

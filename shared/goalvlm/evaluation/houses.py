@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -140,14 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         check_episode_range(args.split, args.first, args.episodes, world=args.world)
+        if args.json and Path(args.json).is_dir():
+            raise CliError(f"--json {args.json} is a folder; give a file name")
     except CliError as exc:
         print(f"goalvlm eval houses: {exc}", file=sys.stderr)
         return exc.code
     result = house_statistics(args.world, args.split, args.first, args.episodes)
     print(summary_table(result))
     if args.json:
-        from pathlib import Path
-
         from goalvlm.evaluation.store import atomic_write_json
 
         atomic_write_json(Path(args.json), result)
