@@ -250,3 +250,45 @@ def test_an_oracle_run_is_labelled_an_upper_bound_and_reaches_a_found_target(tmp
     report = (out / "report.md").read_text()
     assert "> **Upper bound**: the oracle detector and the oracle-geodesic reasoner read the simulator's" in report
     assert math.isclose(results["aggregate"]["DTG"], 0.0)
+
+
+class ScriptedDetector:
+    """The configured detector the confirmation oracle wraps: answers the prompts it was told to, on fixed ids."""
+
+    name = "scripted"
+
+    def __init__(self, answers: dict[str, list[tuple[int, float]]]) -> None:
+        self.answers = answers
+
+    def detect(self, rgb, prompts, threshold=0.3, ground_truth=None):
+        from goalvlm.perception import Detection
+
+        ids = ground_truth.instance_ids
+        out = []
+        for prompt in prompts:
+            for iid, score in self.answers.get(prompt, []):
+                mask = ids == iid
+                rows, cols = np.nonzero(mask)
+                out.append(Detection(prompt, score, (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1), mask))
+        return out
+
+
+def test_the_confirmation_oracle_keeps_goal_detections_on_a_target_and_drops_the_look_alikes():
+    from goalvlm.evaluation.oracles import ConfirmationOracle
+
+    gt = frame()  # the red cushion (2) on the sofa (1); a mug too small to resolve (6)
+    truth = SubtaskTruth(None, None, 1.0)
+    goal = "the red cushion on the sofa in the living room"
+    truth.begin(goal, "cushion", [2])
+    # the detector sees the description on the cushion without its head noun, and on the sofa (a look-alike)
+    base = ScriptedDetector({goal: [(2, 0.4), (1, 0.7)], "sofa": [(1, 0.9)]})
+    oracle = ConfirmationOracle(truth, lambda: base)
+    found = oracle.detect(None, [goal, "cushion", "sofa"], 0.3, gt)
+    got = sorted((d.prompt, int(np.unique(gt.instance_ids[d.mask])[0]), d.score) for d in found)
+    # the sighting on the target is the goal beyond doubt (with its head noun), the sofa stays a sofa only
+    assert got == [("cushion", 2, 1.0), ("sofa", 1, 0.9), (goal, 2, 1.0)]
+    # what the detector never saw the oracle does not add: nothing on the cushion, nothing confirmed
+    blind = ConfirmationOracle(truth, lambda: ScriptedDetector({goal: [(1, 0.7)], "sofa": [(1, 0.9)]}))
+    assert [(d.prompt, d.score) for d in blind.detect(None, [goal, "cushion", "sofa"], 0.3, gt)] == [("sofa", 0.9)]
+    with pytest.raises(ValueError, match="ground truth"):
+        oracle.detect(None, [goal], 0.3, None)

@@ -39,7 +39,7 @@ DetectorBackend = Literal["sim", "sam3", "http"]  # goalvlm.backends.DETECTORS
 ReasonerBackend = Literal["prior", "openai", "transformers", "http"]  # goalvlm.backends.REASONERS
 # upper bounds that read the simulator's ground truth (goalvlm.evaluation.oracles): goalvlm eval's --detector and
 # --reasoner take them, a config never does, so no service can be started with one
-OracleDetector = Literal["oracle"]  # goalvlm.evaluation.oracles.ORACLE_DETECTORS
+OracleDetector = Literal["oracle", "oracle-confirmation"]  # goalvlm.evaluation.oracles.ORACLE_DETECTORS
 OracleReasoner = Literal["oracle-semantic", "oracle-geodesic"]  # goalvlm.evaluation.oracles.ORACLE_REASONERS
 ChainMode = Literal["all", "chain"]  # goalvlm.backends.prompt_chain
 BusMode = Literal["peer", "client"]  # goalvlm.bus.make_config

@@ -59,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allocation", default="greedy", choices=get_args(Allocation),
                    help="how the team shares out frontiers")
     p.add_argument("--detector", default="sim", choices=get_args(DetectorBackend) + get_args(OracleDetector),
-                   help="detector backend; oracle: the simulator's ground-truth masks without noise (an upper bound)")
+                   help="detector backend; oracle: the simulator's ground-truth masks without noise, "
+                        "oracle-confirmation: the config's detector with its goal detections judged by ground truth "
+                        "(upper bounds)")
     p.add_argument("--reasoner", default="prior", choices=get_args(ReasonerBackend) + get_args(OracleReasoner),
                    help="reasoner backend; oracle-semantic: frontiers ranked by their true room's affinity for the "
                         "goal, oracle-geodesic: by their true geodesic distance to the target (upper bounds: the "

@@ -73,6 +73,11 @@ class SubtaskTruth:
         return self._goal_text
 
     @property
+    def targets(self) -> tuple[int, ...]:
+        """The instance ids any of which the subtask's goal names."""
+        return self._targets
+
+    @property
     def category_names(self) -> frozenset[str]:
         """Every object category the world generator knows."""
         return category_names()

@@ -7,6 +7,11 @@ one (``goalvlm.config.refuse_oracle``), so no service ever serves one.
 * ``--detector oracle`` -- ground-truth masks without noise: every instance in the frame (at least
   ``MIN_PIXELS`` pixels) whose name a prompt is -- its category, its description, or a broader name of its
   category that no category has ("sink" for a kitchen sink) -- with score 1 and exactly its pixels;
+* ``--detector oracle-confirmation`` -- the configured detector, with every detection of the goal judged by
+  ground truth: one whose mask lies mostly (``ON_TARGET_FRACTION``) on a target is the goal for sure (score 1
+  for the goal, its head noun and its broader name alike, so every check passes), any other is dropped; the
+  landmarks are the detector's own. What a perfect confirmation of what the detector sees would gain: no
+  look-alike is ever taken for the goal, no true sighting refused;
 * ``--reasoner oracle-semantic`` -- each frontier scored by how likely the true room holding its waypoint has
   the goal, by the world generator's room-object affinities (a description's named room for a description):
   what a perfect semantic reasoner would say;
@@ -42,6 +47,7 @@ from goalvlm.perception import (
 )
 
 MIN_PIXELS = 3  # as the sim detector: a smaller patch is no object a detector resolves
+ON_TARGET_FRACTION = 0.5  # a goal detection is on a target when at least this share of its mask is
 GEODESIC_SCALE_M = 1.0  # a frontier 1 m farther from the target scores e^-1 of the nearest one
 
 
@@ -54,7 +60,8 @@ class GroundTruthDetector:
 
     name = "oracle"
 
-    def __init__(self, truth: SubtaskTruth, min_pixels: int = MIN_PIXELS) -> None:
+    def __init__(self, truth: SubtaskTruth, base: Callable[[], Detector] | None = None,
+                 min_pixels: int = MIN_PIXELS) -> None:
         self._categories = truth.category_names
         self._min_pixels = int(min_pixels)
         self._names: dict[tuple[str, str], frozenset[str]] = {}
@@ -87,6 +94,44 @@ class GroundTruthDetector:
                     mask = masks.setdefault(iid, ids == iid)
                     detections.append(Detection(prompt=prompt, score=1.0, box=_box(mask), mask=mask, label=prompt))
         return detections
+
+
+class ConfirmationOracle:
+    """``--detector oracle-confirmation``: see the module docstring."""
+
+    name = "oracle-confirmation"
+
+    def __init__(self, truth: SubtaskTruth, base: Callable[[], Detector]) -> None:
+        self.truth, self.base = truth, base()
+
+    def goal_prompts(self) -> set[str]:
+        """The prompts an agent asks to find the subtask's goal: the goal, a description's head noun, and the
+        broader name it checks (``goalvlm.agent.goal.Goal``)."""
+        from goalvlm.language import broader_name, head_noun, is_description
+
+        goal = self.truth.goal_text
+        head = head_noun(goal) if is_description(goal) else None
+        return {_name(p) for p in (goal, head, broader_name(head or goal)) if p}
+
+    def detect(self, rgb: np.ndarray | None, prompts: list[str], threshold: float = 0.3,
+               ground_truth: GroundTruth | None = None) -> list[Detection]:
+        if ground_truth is None:
+            raise ValueError("the confirmation oracle judges from the simulator's ground truth: pass ground_truth")
+        detections = self.base.detect(rgb, prompts, threshold, ground_truth)
+        ids = np.asarray(ground_truth.instance_ids)
+        on_target = np.isin(ids, np.asarray(self.truth.targets, dtype=ids.dtype))
+        wanted = self.goal_prompts()
+        asked = [p for p in prompts if _name(p) in wanted]
+        kept = [d for d in detections if _name(d.prompt) not in wanted]
+        masks: list[np.ndarray] = []
+        for d in detections:
+            if _name(d.prompt) in wanted and d.mask.any() and on_target[d.mask].mean() >= ON_TARGET_FRACTION:
+                mask = d.mask & on_target
+                if not any(np.array_equal(mask, m) for m in masks):
+                    masks.append(mask)
+        for mask in masks:  # every goal prompt on every sighted target: the goal, beyond doubt
+            kept += [Detection(prompt=p, score=1.0, box=_box(mask), mask=mask, label=p) for p in asked]
+        return kept
 
 
 def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
@@ -154,7 +199,11 @@ class GeodesicOracle(_RankingOracle):
         return np.where(np.isfinite(d), np.exp(-(d - finite.min()) / GEODESIC_SCALE_M), 0.0)
 
 
-ORACLE_DETECTORS: dict[str, Callable[[SubtaskTruth], Detector]] = {"oracle": GroundTruthDetector}
+# a detector oracle is made from the subtask's truth and, to wrap it, a maker of the configured detector
+ORACLE_DETECTORS: dict[str, Callable[[SubtaskTruth, Callable[[], Detector]], Detector]] = {
+    "oracle": GroundTruthDetector,
+    "oracle-confirmation": ConfirmationOracle,
+}
 ORACLE_REASONERS: dict[str, Callable[[SubtaskTruth, Reasoner], Reasoner]] = {
     "oracle-semantic": SemanticOracle,
     "oracle-geodesic": GeodesicOracle,
@@ -180,8 +229,8 @@ class Oracles:
     def __bool__(self) -> bool:
         return bool(self.detector or self.reasoner)
 
-    def detector_for(self, truth: SubtaskTruth) -> Detector | None:
-        return ORACLE_DETECTORS[self.detector](truth) if self.detector else None
+    def detector_for(self, truth: SubtaskTruth, base: Callable[[], Detector]) -> Detector | None:
+        return ORACLE_DETECTORS[self.detector](truth, base) if self.detector else None
 
     def reasoner_for(self, truth: SubtaskTruth, base: Reasoner) -> Reasoner:
         return ORACLE_REASONERS[self.reasoner](truth, base) if self.reasoner else base
@@ -191,5 +240,6 @@ def is_oracle(name: str | None) -> bool:
     return name in ORACLE_DETECTORS or name in ORACLE_REASONERS
 
 
-__all__ = ["GEODESIC_SCALE_M", "MIN_PIXELS", "ORACLE_DETECTORS", "ORACLE_REASONERS", "GeodesicOracle",
-           "GroundTruthDetector", "Oracles", "SemanticOracle", "as_distribution", "is_oracle"]
+__all__ = ["GEODESIC_SCALE_M", "MIN_PIXELS", "ON_TARGET_FRACTION", "ORACLE_DETECTORS", "ORACLE_REASONERS",
+           "ConfirmationOracle", "GeodesicOracle", "GroundTruthDetector", "Oracles", "SemanticOracle",
+           "as_distribution", "is_oracle"]

@@ -88,7 +88,8 @@ def make_backends(cfg: GoalVLMConfig, oracles: Oracles | None = None,
     if oracles and truth is None:
         raise ValueError("an oracle needs the subtask's ground truth, which only the evaluation runner holds")
     # the sim detector's noise follows the world's seed (its ground truth)
-    detector = oracles.detector_for(truth) if oracles.detector else make_detector(cfg.detector)
+    detector = (oracles.detector_for(truth, lambda: make_detector(cfg.detector)) if oracles.detector
+                else make_detector(cfg.detector))
     reasoner = None
     if cfg.policy.name == "goalvlm" and cfg.policy.use_reasoning:
         reasoner = oracles.reasoner_for(truth, make_reasoner(cfg.reasoner))
