@@ -10,6 +10,7 @@ a run of another configuration (or anything else) is refused unless --overwrite 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import hashlib
 import multiprocessing as mp
@@ -36,6 +37,17 @@ from goalvlm.config import Allocation, DetectorBackend, OracleDetector, OracleRe
 from goalvlm.evaluation.environment import current_environment, environment_id, git_revision, run_environment_ids
 from goalvlm.evaluation.store import RUN_ARTEFACTS, RunStore
 
+EXECUTORS = ("local", "ray")
+
+
+def ray_address(text: str) -> str:
+    from goalvlm.evaluation.cluster import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="goalvlm eval", description=__doc__)
@@ -45,7 +57,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int_range(0), default=None,
                    help="draw episodes from this generator seed (default: the split's own)")
     p.add_argument("--agents", type=int_range(1, 64), default=2, help="agents per team")
-    p.add_argument("--workers", type=int_range(1, 256), default=2, help="episodes run in parallel, one core each")
+    p.add_argument("--workers", type=int_range(1, 256), default=2,
+                   help="episodes run in parallel, one core each (with --executor ray and no --address: the CPUs "
+                        "of the Ray started for the run)")
+    p.add_argument("--executor", default="local", choices=EXECUTORS,
+                   help="local: a process pool on this machine; ray: one Ray task per episode, on a Ray started "
+                        "for the run or on the cluster at --address (the run folder is the same either way)")
+    p.add_argument("--address", type=ray_address, default=None,
+                   help="with --executor ray: the cluster's head, HOST:PORT or ray://HOST:PORT (default: start a "
+                        "local Ray of --workers CPUs)")
     p.add_argument("--out", required=True, help="run folder (required; resumed when it holds this run)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out (another configuration, or a fresh start) instead of refusing")
@@ -103,6 +123,21 @@ def run_options(args: argparse.Namespace) -> dict[str, Any]:
         "config": str(Path(args.config).resolve()) if args.config else None,
         "step_budget": args.step_budget,
     }
+
+
+def check_executor(args: argparse.Namespace):
+    """The ``ray`` module for ``--executor ray`` (None for the local pool), once the cluster at ``--address``
+    answers: refused before anything is written."""
+    if args.executor != "ray":
+        if args.address is not None:
+            raise CliError("--address names a Ray cluster: it needs --executor ray")
+        return None
+    from goalvlm.evaluation.cluster import check_reachable, import_ray
+
+    ray = import_ray(local=args.address is None)
+    if args.address is not None:
+        check_reachable(args.address)
+    return ray
 
 
 def _worker_init() -> None:
@@ -166,6 +201,7 @@ def evaluate(args: argparse.Namespace) -> int:
     # the file and the GOALVLM_ environment: refused here, before any worker starts or anything is written
     load_config(args.config, lambda: config_for(options))
     check_episode_range(args.split, args.first, args.episodes)
+    ray = check_executor(args)
     store = RunStore(args.out)
     prepare_run_folder(store, options, args.overwrite)
     indices = list(range(args.first, args.first + args.episodes))
@@ -197,7 +233,25 @@ def evaluate(args: argparse.Namespace) -> int:
     with progress:
         task = progress.add_task("eval", total=len(indices), completed=done_before, resumed=done_before,
                                  subtasks=n_sub, sr=f"{n_succ / n_sub:.3f}" if n_sub else "-")
-        if jobs:
+        if jobs and ray is not None:
+            from goalvlm.evaluation.cluster import run_on_ray, start
+
+            start(ray, args.address, args.workers)
+            try:
+                with contextlib.closing(run_on_ray(ray, store, [(j[0], j[3]) for j in jobs], options,
+                                                   revision)) as results:
+                    for record in results:
+                        records.append(record)
+                        n_sub += len(record["subtasks"])
+                        n_succ += sum(int(s["success"]) for s in record["subtasks"])
+                        progress.update(task, advance=1, subtasks=n_sub, sr=f"{n_succ / max(n_sub, 1):.3f}")
+            except KeyboardInterrupt:
+                print(f"\ninterrupted; finished episodes are kept in {store.root}, re-run to resume",
+                      file=sys.stderr)
+                return 130
+            finally:
+                ray.shutdown()
+        elif jobs:
             workers = max(1, min(args.workers, len(jobs)))
             ctx = mp.get_context("spawn")  # no forked torch/embree state
             if workers == 1:

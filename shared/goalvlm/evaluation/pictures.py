@@ -3,6 +3,7 @@ the targets and the STOPs; and the helpers the report's charts share (titles wra
 
 from __future__ import annotations
 
+import io
 import textwrap
 from pathlib import Path
 from typing import Any
@@ -137,13 +138,20 @@ def episode_figure(trace, result, title: str | None = None):
     return fig
 
 
-def draw_episode(path: Path, episode, trace, result, title: str | None = None) -> None:
+def episode_png(episode, trace, result, title: str | None = None) -> bytes:
+    """The episode picture as PNG bytes: what a worker without the run folder's filesystem sends back."""
     plt = pyplot()
+    fig = episode_figure(trace, result, title)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=100)
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def draw_episode(path: Path, episode, trace, result, title: str | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig = episode_figure(trace, result, title)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    path.write_bytes(episode_png(episode, trace, result, title))
 
 
 def summary_lines(result) -> list[dict[str, Any]]:

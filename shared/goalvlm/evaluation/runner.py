@@ -335,9 +335,10 @@ def load_episode(options: dict[str, Any], index: int):
     return episode, next(iter(houses.values()))
 
 
-def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool = False,
-                    out: str | None = None) -> dict[str, Any]:
-    """The worker entry of ``goalvlm eval``: generate episode ``index`` of the split, run it, return its record."""
+def play_episode_job(index: int, options: dict[str, Any],
+                     draw_trajectory: bool = False) -> tuple[dict[str, Any], bytes | None]:
+    """Generate episode ``index`` of the split and run it: its record and, when drawn, its picture as PNG bytes
+    (for the record's ``trajectory_picture``, a path relative to the run folder)."""
     cfg = config_for(options)
     t0 = time.perf_counter()
     episode, scene = load_episode(options, index)
@@ -348,13 +349,30 @@ def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool =
     wall = time.perf_counter() - t0
     record = result.to_dict()
     record.update({"index": index, "wall_s": wall, **stats})
-    if trace is not None and out is not None:
-        from goalvlm.evaluation.pictures import draw_episode
+    picture = None
+    if trace is not None:
+        from goalvlm.evaluation.pictures import episode_png
 
-        rel = Path("trajectories") / f"{episode_id}.png"
-        draw_episode(Path(out) / rel, episode, trace, result)
-        record["trajectory_picture"] = str(rel)
-    return _json_safe(record)
+        picture = episode_png(episode, trace, result)
+        record["trajectory_picture"] = str(trajectory_picture_path(episode_id))
+    return _json_safe(record), picture
+
+
+def trajectory_picture_path(episode_id: str) -> Path:
+    """Where an episode's picture lies in the run folder."""
+    return Path("trajectories") / f"{episode_id}.png"
+
+
+def run_episode_job(index: int, options: dict[str, Any], draw_trajectory: bool = False,
+                    out: str | None = None) -> dict[str, Any]:
+    """The worker entry of ``goalvlm eval``'s local pool: run episode ``index``, draw it into ``out``, return
+    its record."""
+    record, picture = play_episode_job(index, options, draw_trajectory=draw_trajectory and out is not None)
+    if picture is not None:
+        path = Path(out) / record["trajectory_picture"]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(picture)
+    return record
 
 
 def _json_safe(obj: Any) -> Any:
