@@ -24,8 +24,8 @@ $(STAMP): pyproject.toml constraints.txt
 	  $(BIN)/pip install -q torch==2.13.0 --index-url $(TORCH_CPU_INDEX); \
 	fi
 	# every library at the version the published results were measured with (constraints.txt)
-	# the core and every extra: the sim, the drone gateway, the model backends, the test tools
-	$(BIN)/pip install -q -c constraints.txt -e '.[sim,drone,models,dev]'
+	# the core and every extra: the sim, the drone gateway, the model backends, Ray for eval, the test tools
+	$(BIN)/pip install -q -c constraints.txt -e '.[sim,drone,models,cluster,dev]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -23,7 +23,8 @@ COPY pyproject.toml README.md constraints.txt ./
 COPY shared ./shared
 COPY services ./services
 # every library at the version the published results were measured with
-# the core and the extras of every service: the sim, the drone gateway, the model backends
+# the core and the extras of every service: the sim, the drone gateway, the model backends; not cluster (Ray,
+# for `goalvlm eval --executor ray`): no service runs an evaluation, and Ray would add about 240 MB to each of them
 RUN pip install -c constraints.txt -e '.[sim,drone,models]' \
     && useradd --create-home --uid 1000 goalvlm \
     && mkdir -p /app/runs && chown goalvlm /app/runs
