@@ -126,8 +126,10 @@ def _same_as_plain(out: Path, plain: Path, episodes: int, pictures: int) -> None
 
 
 def test_a_folder_started_on_a_ray_cluster_is_finished_locally_as_a_local_run(tmp_path, ray_head, ray_env):
-    plain, started = tmp_path / "plain", tmp_path / "started"
-    one = [*TINY, "--workers", "1"]
+    plain, started, config = tmp_path / "plain", tmp_path / "started", tmp_path / "short.yaml"
+    config.write_text("policy:\n  step_budget: 6\n")  # sent to the tasks with them: a node need not hold it
+    cut = TINY.index("--step-budget")
+    one = [*TINY[:cut], *TINY[cut + 2 :], "--workers", "1", "--config", str(config)]
     assert eval_main([*one, "--episodes", "2", "--out", str(plain)]) == 0
     done = _eval_process(
         [*one, "--episodes", "1", "--out", str(started), "--executor", "ray", "--address", ray_head], ray_env
@@ -135,6 +137,7 @@ def test_a_folder_started_on_a_ray_cluster_is_finished_locally_as_a_local_run(tm
     assert done.returncode == 0, done.stderr[-3000:]
     assert eval_main([*one, "--episodes", "2", "--out", str(started)]) == 0
     _same_as_plain(started, plain, episodes=2, pictures=2)
+    assert all(s["steps"] <= 6 for r in _records(started).values() for s in r["subtasks"])
 
 
 @pytest.mark.slow

@@ -9,7 +9,9 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -94,10 +96,16 @@ def goalvlm_environment() -> dict[str, str]:
 
 
 def play_on_worker(
-    index: int, options: dict[str, Any], draw: bool, revision: str, settings: dict[str, str]
+    index: int,
+    options: dict[str, Any],
+    draw: bool,
+    revision: str,
+    settings: dict[str, str],
+    config_text: str | None,
 ) -> tuple[dict[str, Any], bytes | None]:
-    """The Ray task: one episode, with the same one-thread setup and ``GOALVLM_*`` settings as a local worker;
-    its record carries the environment of the node it ran on."""
+    """The Ray task: one episode, with the same one-thread setup, ``GOALVLM_*`` settings and ``--config`` file
+    (sent as text: a node need not hold it) as a local worker; its record carries the environment of the node
+    it ran on."""
     from goalvlm.evaluation.cli import _worker_init
     from goalvlm.evaluation.environment import current_environment, environment_id
     from goalvlm.evaluation.runner import play_episode_job
@@ -106,7 +114,12 @@ def play_on_worker(
     for name in [k for k in os.environ if k.upper().startswith("GOALVLM_") and k not in settings]:
         del os.environ[name]  # a node's own settings would change the run the driver recorded
     os.environ.update(settings)
-    record, picture = play_episode_job(index, options, draw_trajectory=draw)
+    with tempfile.TemporaryDirectory(prefix="goalvlm-eval-") as folder:
+        if config_text is not None:
+            config = Path(folder) / "config.yaml"
+            config.write_text(config_text)
+            options = {**options, "config": str(config)}  # the file is read from here only: the record names none
+        record, picture = play_episode_job(index, options, draw_trajectory=draw)
     environment = current_environment()
     record.update({"git_revision": revision, "environment": environment, "environment_id": environment_id(environment)})
     return record, picture
@@ -133,8 +146,9 @@ def run_on_ray(
     stored first."""
     task = ray.remote(num_cpus=1)(play_on_worker)
     settings = goalvlm_environment()
+    config_text = Path(options["config"]).read_text() if options.get("config") else None
     options_ref = ray.put(options)
-    pending = {task.remote(index, options_ref, draw, revision, settings): index for index, draw in jobs}
+    pending = {task.remote(index, options_ref, draw, revision, settings, config_text): index for index, draw in jobs}
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
