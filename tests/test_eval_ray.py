@@ -66,6 +66,10 @@ def ray_head(ray_env):
             "127.0.0.1",
             "--disable-usage-stats",
             "--include-dashboard=false",
+            "--dashboard-agent-listen-port",  # its fixed default would meet another Ray on this machine
+            str(free_port()),
+            "--object-store-memory",
+            str(128 * 1024**2),
         ],
         env=ray_env,
         stdout=subprocess.DEVNULL,
@@ -100,6 +104,11 @@ def _eval_process(args: list[str], env: dict[str, str], timeout_s: float = 180) 
     return subprocess.run(
         [sys.executable, "-m", "goalvlm.cli", "eval", *args], env=env, capture_output=True, text=True, timeout=timeout_s
     )
+
+
+def _interruptible() -> None:
+    # a shell's background job ignores SIGINT, and the run would inherit that: Ctrl-C must reach it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _records(out: Path) -> dict[str, dict]:
@@ -211,3 +220,31 @@ def test_an_address_without_the_ray_executor_is_refused(tmp_path, capsys):
 def test_a_cluster_address_is_host_and_port_or_a_ray_client_url():
     for address in ("127.0.0.1:6379", "head.example:6379", "[::1]:6379", "ray://head.example:10001"):
         assert parse_address(address) == address
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_tasks_and_keeps_the_finished_episodes(tmp_path, ray_head, ray_env):
+    out = tmp_path / "run"
+    args = [*TINY, "--episodes", "6", "--out", str(out), "--executor", "ray", "--address", ray_head]
+    run = subprocess.Popen(
+        [sys.executable, "-m", "goalvlm.cli", "eval", *args],
+        env=ray_env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=_interruptible,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not list((out / "episodes").glob("*.json")) and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        run.send_signal(signal.SIGINT)
+        _, stderr = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 130, stderr[-3000:]
+    assert "interrupted; finished episodes are kept" in stderr
+    kept = _records(out)
+    assert 1 <= len(kept) < 6 and all(r["subtasks"] for r in kept.values())

@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, get_args
 
@@ -167,6 +168,42 @@ def _run_one(job: tuple[int, dict[str, Any], str, bool, str, dict[str, Any]]) ->
     return record
 
 
+@contextlib.contextmanager
+def pool_results(workers: int, store: RunStore, jobs: list[tuple[int, bool]], options: dict[str, Any],
+                 revision: str, environment: dict[str, Any]) -> Iterator[Iterator[dict[str, Any]]]:
+    """The records of ``jobs`` as a local process pool finishes them (each worker writes its own); Ctrl-C
+    stops the pool."""
+    work = [(i, options, str(store.root), draw, revision, environment) for i, draw in jobs]
+    workers = max(1, min(workers, len(work)))
+    if workers == 1:
+        _worker_init()
+        yield map(_run_one, work)
+        return
+    pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)  # no forked torch/embree state
+    try:
+        yield pool.imap_unordered(_run_one, work)
+    except KeyboardInterrupt:
+        pool.terminate()
+        raise
+    finally:
+        pool.close()
+        pool.join()
+
+
+@contextlib.contextmanager
+def ray_results(ray: Any, address: str | None, cpus: int, store: RunStore, jobs: list[tuple[int, bool]],
+                options: dict[str, Any], revision: str) -> Iterator[Iterator[dict[str, Any]]]:
+    """The records of ``jobs`` as Ray tasks finish them (the driver writes them); leaving cancels the rest."""
+    from goalvlm.evaluation.cluster import run_on_ray, start
+
+    try:
+        start(ray, address, cpus)
+        with contextlib.closing(run_on_ray(ray, store, jobs, options, revision)) as results:
+            yield results
+    finally:
+        ray.shutdown()
+
+
 def run_revision(records: list[dict[str, Any]]) -> str:
     """The revision the episodes ran: workers import the code when a run starts, so each episode carries the
     revision of its invocation; a run resumed across commits says so instead of naming the last one."""
@@ -210,8 +247,7 @@ def evaluate(args: argparse.Namespace) -> int:
     revision = git_revision()  # read now: a commit made while the run goes is not what its workers run
     environment = current_environment()  # workers are spawned from this interpreter: theirs is the same
     env_id = environment_id(environment)
-    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision, environment)
-            for i in todo]
+    jobs = [(i, i - args.first < args.trajectory_pictures) for i in todo]  # (index, draw its picture)
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -233,13 +269,11 @@ def evaluate(args: argparse.Namespace) -> int:
     with progress:
         task = progress.add_task("eval", total=len(indices), completed=done_before, resumed=done_before,
                                  subtasks=n_sub, sr=f"{n_succ / n_sub:.3f}" if n_sub else "-")
-        if jobs and ray is not None:
-            from goalvlm.evaluation.cluster import run_on_ray, start
-
-            start(ray, args.address, args.workers)
+        if jobs:
+            run = (ray_results(ray, args.address, args.workers, store, jobs, options, revision) if ray is not None
+                   else pool_results(args.workers, store, jobs, options, revision, environment))
             try:
-                with contextlib.closing(run_on_ray(ray, store, [(j[0], j[3]) for j in jobs], options,
-                                                   revision)) as results:
+                with run as results:
                     for record in results:
                         records.append(record)
                         n_sub += len(record["subtasks"])
@@ -249,34 +283,6 @@ def evaluate(args: argparse.Namespace) -> int:
                 print(f"\ninterrupted; finished episodes are kept in {store.root}, re-run to resume",
                       file=sys.stderr)
                 return 130
-            finally:
-                ray.shutdown()
-        elif jobs:
-            workers = max(1, min(args.workers, len(jobs)))
-            ctx = mp.get_context("spawn")  # no forked torch/embree state
-            if workers == 1:
-                _worker_init()
-                results = map(_run_one, jobs)
-                pool = None
-            else:
-                pool = ctx.Pool(workers, initializer=_worker_init, maxtasksperchild=None)
-                results = pool.imap_unordered(_run_one, jobs)
-            try:
-                for record in results:
-                    records.append(record)
-                    n_sub += len(record["subtasks"])
-                    n_succ += sum(int(s["success"]) for s in record["subtasks"])
-                    progress.update(task, advance=1, subtasks=n_sub, sr=f"{n_succ / max(n_sub, 1):.3f}")
-            except KeyboardInterrupt:
-                if pool is not None:
-                    pool.terminate()
-                print(f"\ninterrupted; finished episodes are kept in {store.root}, re-run to resume",
-                      file=sys.stderr)
-                return 130
-            finally:
-                if pool is not None:
-                    pool.close()
-                    pool.join()
     from goalvlm.evaluation.report import write_reports
 
     summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
