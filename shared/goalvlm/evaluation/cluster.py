@@ -56,15 +56,16 @@ def check_reachable(address: str, timeout_s: float = REACH_TIMEOUT_S) -> None:
 
 
 def import_ray(local: bool):
-    """The ``ray`` module, or one line naming the extra. A Ray started for this run alone stays on loopback
-    (Ray otherwise binds and dials the host's network address) with token authentication (explicitly: Ray
-    warns when it picks that itself); both settings are read when ``ray`` is imported."""
+    """The ``ray`` module, or one line naming the extra. Ray reads these settings when it is imported: no usage
+    reports (the station reaches no outside service); and a Ray started for this run alone stays on loopback
+    (Ray otherwise binds and dials the host's network address), with token authentication asked for
+    explicitly (Ray warns when it picks that itself)."""
     from goalvlm.extras import MissingExtra, import_optional
 
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if local:
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         os.environ.setdefault("RAY_AUTH_MODE", "token")
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         return import_optional("ray", "cluster")
     except MissingExtra as exc:
@@ -73,7 +74,6 @@ def import_ray(local: bool):
 
 def start(ray: Any, address: str | None, cpus: int) -> None:
     """Connect to the cluster at ``address``, or start a Ray of ``cpus`` CPUs for this run."""
-    quiet = {"logging_level": logging.WARNING, "log_to_driver": True}
     try:
         if address is None:
             ray.init(
@@ -81,10 +81,10 @@ def start(ray: Any, address: str | None, cpus: int) -> None:
                 num_cpus=cpus,
                 include_dashboard=False,
                 object_store_memory=LOCAL_OBJECT_STORE_BYTES,
-                **quiet,
+                logging_level=logging.WARNING,
             )
         else:
-            ray.init(address=address, **quiet)
+            ray.init(address=address, logging_level=logging.WARNING)
     except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ValueError ... for one bad start
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         raise CliError(f"cannot start on {where}: {one_line(exc)[:300]}", 1) from None
