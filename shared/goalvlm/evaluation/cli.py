@@ -10,6 +10,7 @@ a run of another configuration (or anything else) is refused unless --overwrite 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import hashlib
 import multiprocessing as mp
@@ -17,6 +18,7 @@ import os
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, get_args
 
@@ -37,6 +39,17 @@ from goalvlm.config import Allocation, DetectorBackend, OracleDetector, OracleRe
 from goalvlm.evaluation.environment import current_environment, environment_id, git_revision, run_environment_ids
 from goalvlm.evaluation.store import RUN_ARTEFACTS, RunStore
 
+EXECUTORS = ("local", "ray")
+
+
+def ray_address(text: str) -> str:
+    from goalvlm.evaluation.cluster import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="goalvlm eval", description=__doc__)
@@ -49,7 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int_range(0), default=None,
                    help="draw episodes from this generator seed (default: the split's own)")
     p.add_argument("--agents", type=int_range(1, 64), default=2, help="agents per team")
-    p.add_argument("--workers", type=int_range(1, 256), default=2, help="episodes run in parallel, one core each")
+    p.add_argument("--workers", type=int_range(1, 256), default=2,
+                   help="episodes run in parallel, one core each (with --executor ray and no --address: the CPUs "
+                        "of the Ray started for the run)")
+    p.add_argument("--executor", default="local", choices=EXECUTORS,
+                   help="local: a process pool on this machine; ray: one Ray task per episode, on a Ray started "
+                        "for the run or on the cluster at --address (the run folder is the same either way)")
+    p.add_argument("--address", type=ray_address, default=None,
+                   help="with --executor ray: the cluster's head, HOST:PORT or ray://HOST:PORT (default: start a "
+                        "local Ray of --workers CPUs)")
     p.add_argument("--out", required=True, help="run folder (required; resumed when it holds this run)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out (another configuration, or a fresh start) instead of refusing")
@@ -112,6 +133,21 @@ def run_options(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def check_executor(args: argparse.Namespace):
+    """The ``ray`` module for ``--executor ray`` (None for the local pool), once the cluster at ``--address``
+    answers: refused before anything is written."""
+    if args.executor != "ray":
+        if args.address is not None:
+            raise CliError("--address names a Ray cluster: it needs --executor ray")
+        return None
+    from goalvlm.evaluation.cluster import check_reachable, import_ray
+
+    ray = import_ray(local=args.address is None)
+    if args.address is not None:
+        check_reachable(args.address)
+    return ray
+
+
 def _worker_init() -> None:
     # each worker is one core's worth of work: no nested thread pools fighting over 2 cores
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -137,6 +173,42 @@ def _run_one(job: tuple[int, dict[str, Any], str, bool, str, dict[str, Any]]) ->
     record["environment_id"] = environment_id(environment)
     RunStore(out).write_episode(record["episode_id"], record)
     return record
+
+
+@contextlib.contextmanager
+def pool_results(workers: int, store: RunStore, jobs: list[tuple[int, bool]], options: dict[str, Any],
+                 revision: str, environment: dict[str, Any]) -> Iterator[Iterator[dict[str, Any]]]:
+    """The records of ``jobs`` as a local process pool finishes them (each worker writes its own); Ctrl-C
+    stops the pool."""
+    work = [(i, options, str(store.root), draw, revision, environment) for i, draw in jobs]
+    workers = max(1, min(workers, len(work)))
+    if workers == 1:
+        _worker_init()
+        yield map(_run_one, work)
+        return
+    pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)  # no forked torch/embree state
+    try:
+        yield pool.imap_unordered(_run_one, work)
+    except KeyboardInterrupt:
+        pool.terminate()
+        raise
+    finally:
+        pool.close()
+        pool.join()
+
+
+@contextlib.contextmanager
+def ray_results(ray: Any, address: str | None, cpus: int, store: RunStore, jobs: list[tuple[int, bool]],
+                options: dict[str, Any], revision: str) -> Iterator[Iterator[dict[str, Any]]]:
+    """The records of ``jobs`` as Ray tasks finish them (the driver writes them); leaving cancels the rest."""
+    from goalvlm.evaluation.cluster import run_on_ray, start
+
+    try:
+        start(ray, address, cpus)
+        with contextlib.closing(run_on_ray(ray, store, jobs, options, revision)) as results:
+            yield results
+    finally:
+        ray.shutdown()
 
 
 def run_revision(records: list[dict[str, Any]]) -> str:
@@ -173,6 +245,7 @@ def evaluate(args: argparse.Namespace) -> int:
     # the file and the GOALVLM_ environment: refused here, before any worker starts or anything is written
     cfg = load_config(args.config, lambda: config_for(options))
     check_episode_range(args.split, args.first, args.episodes, world=args.world)
+    ray = check_executor(args)
     store = RunStore(args.out)
     prepare_run_folder(store, options, args.overwrite)
     indices = list(range(args.first, args.first + args.episodes))
@@ -181,8 +254,7 @@ def evaluate(args: argparse.Namespace) -> int:
     revision = git_revision()  # read now: a commit made while the run goes is not what its workers run
     environment = current_environment()  # workers are spawned from this interpreter: theirs is the same
     env_id = environment_id(environment)
-    jobs = [(i, options, str(store.root), i - args.first < args.trajectory_pictures, revision, environment)
-            for i in todo]
+    jobs = [(i, i - args.first < args.trajectory_pictures) for i in todo]  # (index, draw its picture)
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -205,31 +277,19 @@ def evaluate(args: argparse.Namespace) -> int:
         task = progress.add_task("eval", total=len(indices), completed=done_before, resumed=done_before,
                                  subtasks=n_sub, sr=f"{n_succ / n_sub:.3f}" if n_sub else "-")
         if jobs:
-            workers = max(1, min(args.workers, len(jobs)))
-            ctx = mp.get_context("spawn")  # no forked torch/embree state
-            if workers == 1:
-                _worker_init()
-                results = map(_run_one, jobs)
-                pool = None
-            else:
-                pool = ctx.Pool(workers, initializer=_worker_init, maxtasksperchild=None)
-                results = pool.imap_unordered(_run_one, jobs)
+            run = (ray_results(ray, args.address, args.workers, store, jobs, options, revision) if ray is not None
+                   else pool_results(args.workers, store, jobs, options, revision, environment))
             try:
-                for record in results:
-                    records.append(record)
-                    n_sub += len(record["subtasks"])
-                    n_succ += sum(int(s["success"]) for s in record["subtasks"])
-                    progress.update(task, advance=1, subtasks=n_sub, sr=f"{n_succ / max(n_sub, 1):.3f}")
+                with run as results:
+                    for record in results:
+                        records.append(record)
+                        n_sub += len(record["subtasks"])
+                        n_succ += sum(int(s["success"]) for s in record["subtasks"])
+                        progress.update(task, advance=1, subtasks=n_sub, sr=f"{n_succ / max(n_sub, 1):.3f}")
             except KeyboardInterrupt:
-                if pool is not None:
-                    pool.terminate()
                 print(f"\ninterrupted; finished episodes are kept in {store.root}, re-run to resume",
                       file=sys.stderr)
                 return 130
-            finally:
-                if pool is not None:
-                    pool.close()
-                    pool.join()
     from goalvlm.evaluation.report import write_reports
 
     summary = write_reports(store, options, args=vars(args), revision=run_revision(records),
