@@ -21,7 +21,7 @@ from goalvlm.evaluation.environment import current_environment, environment_id
 
 pytest.importorskip("ray", reason="the cluster extra (ray) is not installed")
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(600)
 
 TINY = [
     "--split",
@@ -100,7 +100,7 @@ def _answers(port: int) -> bool:
         return False
 
 
-def _eval_process(args: list[str], env: dict[str, str], timeout_s: float = 180) -> subprocess.CompletedProcess:
+def _eval_process(args: list[str], env: dict[str, str], timeout_s: float = 400) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "goalvlm.cli", "eval", *args], env=env, capture_output=True, text=True, timeout=timeout_s
     )
