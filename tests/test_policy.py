@@ -917,3 +917,31 @@ def test_a_remembered_instance_rejected_for_a_description_stays_rejected_on_the_
     assert fridge.rejected
     agent.start_subtask("refrigerator")
     assert agent.lead is None  # not offered to a later goal either
+
+
+def test_a_description_without_its_head_noun_is_a_hint_only_on_a_landmark_it_names():
+    """"the pink mug on the coffee table in the living room" scores the coffee table's mask (the mug is too
+    small to be detected from afar) and, by its room words, a sofa's: only the coffee table is worth a walk."""
+    from goalvlm.agent.goal import HEAD_MISSED, Goal
+    from goalvlm.perception import Detection
+
+    cfg = GoalVLMConfig()
+    goal = Goal.parse("the pink mug on the coffee table in the living room", cfg, with_memory=True)
+    assert goal.support == {"coffee table"}
+
+    def det(prompt, score, cols):
+        mask = np.zeros((40, 60), bool)
+        mask[10:30, cols[0]:cols[1]] = True
+        return Detection(prompt=prompt, score=score, box=(cols[0], 10, cols[1], 30), mask=mask)
+
+    table, sofa = (5, 25), (35, 55)
+    verdict = goal.verify([det(goal.text, 0.6, table), det("coffee table", 0.8, table),
+                           det(goal.text, 0.5, sofa), det("sofa", 0.9, sofa)], cfg.goal)
+    assert verdict.kept == [] and verdict.rejections.count(HEAD_MISSED) == 2
+    assert len(verdict.head_missed) == 2
+    assert [d.score for d in verdict.hints] == [0.6]  # the coffee table's
+    # a description naming no landmark of the vocabulary keeps every such detection as a hint
+    plain = Goal.parse("the pink mug in the living room", cfg, with_memory=True)
+    assert plain.support == frozenset()
+    verdict = plain.verify([det(plain.text, 0.5, sofa), det("sofa", 0.9, sofa)], cfg.goal)
+    assert [d.score for d in verdict.hints] == [0.5]

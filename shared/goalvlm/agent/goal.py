@@ -11,7 +11,10 @@ detector with and which of the detections name the goal itself.
 * a goal detection where another landmark's name scores the same mask clearly higher is that other object
   (``GoalConfig.reject_competitors``);
 * the landmarks a description's relations name ("above the desk") are its ``anchors``, checked at the STOP
-  (``GoalConfig.check_relations``).
+  (``GoalConfig.check_relations``);
+* a description detected without its head noun is a hint of where to look closer only on a mask that one of
+  the landmarks it names ("the coffee table" of "the mug on the coffee table") also scores: the description's
+  room words and colours fit many things, and each false hint is a walk across the house.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class Goal:
     broader: str | None = None  # a compound name's broader name, prompted to verify it
     check_only: frozenset[str] = frozenset()  # prompted only to check the goal: never remembered or shown
     anchors: frozenset[str] = frozenset()  # the landmarks its relations name, checked at the STOP
+    support: frozenset[str] = frozenset()  # the landmarks it names: a hint needs one of them on its mask
 
     @classmethod
     def parse(cls, goal_text: str, cfg: GoalVLMConfig, with_memory: bool) -> Goal:
@@ -43,11 +47,13 @@ class Goal:
         head = head_noun(goal_text) if verify else None
         broader = broader_name(head or goal_text) if cfg.goal.reject_broader_name else None
         vocabulary = cfg.policy.landmark_vocabulary
-        anchors: set[str] = set()
-        if verify and cfg.goal.check_relations and with_memory:
-            anchors = set(named_landmarks(goal_text, vocabulary)) - {head, broader}
+        named = set(named_landmarks(goal_text, vocabulary)) - {head, broader} if verify else set()
+        anchors = named if cfg.goal.check_relations and with_memory else set()
+        # the landmarks are prompted beside a goal detection only with a memory or competitor checks
+        support = named if with_memory or cfg.goal.reject_competitors else set()
         return cls(text=goal_text.strip(), head=head, broader=broader,
-                   check_only=frozenset({broader} - {None, *vocabulary}), anchors=frozenset(anchors))
+                   check_only=frozenset({broader} - {None, *vocabulary}), anchors=frozenset(anchors),
+                   support=frozenset(support))
 
     @property
     def noun(self) -> str:
@@ -67,6 +73,7 @@ class Goal:
         heads = [d for d in detections if self.head is not None and d.prompt == self.head]
         rivals = [d for d in detections if cfg.reject_competitors and competes(d.prompt, self.noun)]
         broader = [d for d in detections if self.broader is not None and d.prompt == self.broader]
+        support = [d for d in detections if d.prompt in self.support]
         for det in goal_dets:
             reference = det.score
             reason = None
@@ -87,6 +94,8 @@ class Goal:
             else:
                 if reason == HEAD_MISSED:
                     verdict.head_missed.append(det)
+                    if not self.support or best_overlap(det, support, cfg.mask_overlap)[1] >= cfg.description_mask_iou:
+                        verdict.hints.append(det)
                 verdict.rejections.append(reason)
         return verdict
 
@@ -95,6 +104,7 @@ class Goal:
 class Verdict:
     kept: list[Detection] = field(default_factory=list)  # detections of the goal itself
     head_missed: list[Detection] = field(default_factory=list)  # refused only for want of the head noun
+    hints: list[Detection] = field(default_factory=list)  # those of them on a landmark the goal names
     rejections: list[str] = field(default_factory=list)  # why each refused one was refused
 
 

@@ -93,7 +93,7 @@ class Perception:
             self.visible_labels = sorted({d.prompt for d in detections if d.prompt not in (goal.text, goal.head)
                                           and d.prompt not in goal.check_only})
         self.value_map.fuse(self.step_confidence(goal, best), rays, obstacle)
-        return Percept(confirmed=confirmed, sighting=sighting, hints=verdict.head_missed)
+        return Percept(confirmed=confirmed, sighting=sighting, hints=verdict.hints)
 
     def _tall_labels(self, obs: AgentObservation) -> np.ndarray:
         """Per-pixel semantic label 0 for points at least ``tall_obstacle_min_m`` above the floor, else -1."""
