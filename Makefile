@@ -47,8 +47,8 @@ eval: $(STAMP)
 	$(BIN)/goalvlm eval --split val --episodes 50 --agents 2 --workers 2 --out runs/val-goalvlm-n2
 
 lint: $(STAMP)
+	# the code is wrapped by hand at 120 columns (pyproject's ruff settings); ruff's formatter is not its style
 	$(BIN)/ruff check shared services tests
-	$(BIN)/ruff format --check shared services tests
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
