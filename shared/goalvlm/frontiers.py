@@ -334,9 +334,9 @@ def _refill(filled: np.ndarray, explored: np.ndarray, changed: tuple[int, int, i
     if max_cells <= 0:
         filled[r0:r1, c0:c1] = explored[r0:r1, c0:c1]
         return
-    # a pocket reaching into the updated window lies within max_cells of it; an unknown region the crop cuts
-    # at a side that is not the map's reaches farther than that, so it is no pocket
-    o0, o1, p0, p1 = _grown(changed, 2 * max_cells + 1, shape)
+    # a pocket reaching into the updated window lies within max_cells - 1 more cells of it; an unknown region
+    # the crop cuts at a side that is not the map's reaches farther than that, so it is no pocket
+    o0, o1, p0, p1 = _grown(changed, 2 * max_cells, shape)
     unknown = (~explored[o0:o1, p0:p1]).view(np.uint8)
     _, labels, stats, _ = cv2.connectedComponentsWithStats(unknown, connectivity=4)
     small = stats[:, cv2.CC_STAT_AREA] <= max_cells
