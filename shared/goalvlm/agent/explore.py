@@ -14,7 +14,7 @@ from goalvlm.agent.skills import StepContext, Tick, running
 from goalvlm.agent.state import AgentState, Mode
 from goalvlm.allocation import Proposal, same_frontier
 from goalvlm.config import GoalVLMConfig
-from goalvlm.frontiers import Frontier, extract_frontiers
+from goalvlm.frontiers import Frontier, FrontierTracker
 from goalvlm.geometry import MapFrame
 from goalvlm.mapping import EXPLORED, OBSTACLE
 from goalvlm.planning import Controller, Planner, traversable_map
@@ -40,6 +40,9 @@ class Explore:
         self.exhausted = False  # no frontier, no goal: this agent has nothing left to do
         self.last_proposal: Proposal | None = None
         self.fused: np.ndarray | None = None  # the map of the last proposal
+        # one per map the frontiers are read from: each recomputes only where its map changed since last time
+        self.frontiers = FrontierTracker()
+        self.close_frontiers = FrontierTracker()
 
     def reset(self) -> None:
         self.target = None
@@ -99,14 +102,15 @@ class Explore:
         trav = traversable_map(obstacle, visited, self.cfg.planning.agent_radius_m, self.frame.resolution_m,
                                self.controller.collision)
         trav[cell] = True
-        # extract_frontiers marches the agent's distance field over the explored box only (fast); the
+        # the trackers march the agent's distance field over the explored box only (fast); the
         # blacklist is dropped before any K cut (cutting first would hand out fewer than K)
-        frontiers = self._offered(extract_frontiers(obstacle, explored, cell, self.cfg.frontiers, trav, None,
-                                                    self.frame.resolution_m, max_candidates=0))
+        frontiers = self._offered(self.frontiers.extract(obstacle, explored, cell, self.cfg.frontiers, trav, None,
+                                                         self.frame.resolution_m, max_candidates=0))
         if not frontiers:
             # the map has no frontier left but the goal was not found: cover what was only seen from afar
-            frontiers = self._offered(extract_frontiers(obstacle, close_seen & explored, cell, self.cfg.frontiers,
-                                                        trav, None, self.frame.resolution_m, max_candidates=0))
+            frontiers = self._offered(self.close_frontiers.extract(obstacle, close_seen & explored, cell,
+                                                                   self.cfg.frontiers, trav, None,
+                                                                   self.frame.resolution_m, max_candidates=0))
         return frontiers
 
     def _offered(self, ranked: list[Frontier]) -> list[Frontier]:
