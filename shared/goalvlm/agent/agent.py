@@ -42,6 +42,15 @@ _TRAIL_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _BUMP_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
 
 
+def agent_map_config(cfg: GoalVLMConfig) -> GoalVLMConfig:
+    """``cfg`` with the agent's map channels: at least one semantic channel, for "tall" obstacle points (walls,
+    wardrobes) that block a line of sight at camera height; low furniture does not hide what is behind it, so
+    it must not veto a detection."""
+    map_cfg = cfg.model_copy(deep=True)
+    map_cfg.mapping.num_semantic_channels = max(1, cfg.mapping.num_semantic_channels)
+    return map_cfg
+
+
 class NavigationAgent:
     """One robot's mapper + GoalProjector + value map + skills + FMM planner + controller. All state is per
     instance; ``memory`` is this agent's replica of the team memory."""
@@ -53,11 +62,7 @@ class NavigationAgent:
             raise ValueError(f"unknown policy {cfg.policy.name!r}, expected one of {tuple(SCORERS)}")
         self.cfg, self.agent_id, self.memory = cfg, agent_id, memory
         self.frame = frame if frame is not None else MapFrame.from_config(cfg.mapping)
-        # one semantic channel: "tall" obstacle points (walls, wardrobes) that block a line of sight at camera
-        # height; low furniture does not hide what is behind it, so it must not veto a detection
-        map_cfg = cfg.model_copy(deep=True)
-        map_cfg.mapping.num_semantic_channels = max(1, cfg.mapping.num_semantic_channels)
-        self.map = SemanticMap(map_cfg, self.frame)
+        self.map = SemanticMap(agent_map_config(cfg), self.frame)
         self.value_map = ValueMap(cfg, self.frame)
         self.projector = GoalProjector(cfg, self.frame)
         self.planner = Planner(cfg, self.frame.shape)

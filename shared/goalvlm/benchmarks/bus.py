@@ -30,15 +30,22 @@ STEPS = 40
 
 
 def _recorded_steps(cfg: GoalVLMConfig) -> tuple[list[Observation], list]:
-    from goalvlm.mapping import SemanticMap
-    from goalvlm.runtime.exchange import map_update
+    """Observations and the map updates an agent sends for them: its map's channels (``agent_map_config``)
+    and the team channels, the cells seen from close by and the trail."""
+    from goalvlm.agent.agent import agent_map_config
+    from goalvlm.mapping import EXPLORED, SemanticMap
+    from goalvlm.runtime.exchange import map_update, with_team_channels
     from goalvlm.serve import import_services_module
     from goalvlm.sim.scene import make_box_room_scene
     from goalvlm.sim.world import World
 
     observation_message = import_services_module("services.sim.app").observation_message
     world = World(make_box_room_scene(6.0, 5.0), cfg, num_agents=1, seed=0)
-    smap = SemanticMap(cfg)
+    smap = SemanticMap(agent_map_config(cfg))
+    close_seen = np.zeros(smap.frame.shape, bool)
+    trail = np.zeros(smap.frame.shape, bool)
+    rows, cols = np.indices(smap.frame.shape)
+    cx, cy = smap.frame.cell_to_world(rows, cols)
     pattern = [Action.FORWARD, Action.FORWARD, Action.TURN_LEFT, Action.FORWARD, Action.TURN_RIGHT]
     observations, updates, previous = [], [], None
     for seq in range(STEPS):
@@ -46,8 +53,12 @@ def _recorded_steps(cfg: GoalVLMConfig) -> tuple[list[Observation], list]:
         observations.append(observation_message(o, seq))
         smap.update(o.depth, o.pose, o.intrinsics, camera_height_m=o.camera_height_m)
         smap.mark_visited(o.pose)
-        updates.append(map_update(0, seq, smap.grid, previous, smap.frame.resolution_m, o.pose))
-        previous = smap.grid.copy()
+        trail[smap.frame.pose_to_cell(o.pose)] = True
+        near = np.hypot(cx - o.pose[0], cy - o.pose[1]) <= cfg.policy.close_range_m
+        close_seen |= (smap.grid[EXPLORED] > 0.5) & near
+        grid = with_team_channels(smap.grid, close_seen, trail)
+        updates.append(map_update(0, seq, grid, previous, smap.frame.resolution_m, o.pose, team_channels=True))
+        previous = grid
         world.step({0: pattern[seq % len(pattern)]})
     return observations, updates
 
