@@ -232,6 +232,20 @@ def test_semantic_channels_labels_and_weights():
         SemanticMap(GoalVLMConfig()).update(depth, pose, intr, semantic=labels)
 
 
+def test_the_visited_footprint_is_the_whole_map_disc_anywhere_even_across_the_map_edge(cfg):
+    smap = SemanticMap(cfg)
+    n, res = smap.frame.size_cells, cfg.mapping.resolution_m
+    radius = round(cfg.planning.agent_radius_m / res)
+    for row, col in [(240, 240), (0, 0), (2, n - 1), (n - 2, 100), (-2, 50), (n + 1, n + 1), (-40, -40)]:
+        smap.grid[:] = 0.0
+        x, y = smap.frame.cell_to_world(row, col)
+        smap.mark_visited((float(x), float(y), 0.0))
+        disc = np.zeros((n, n), np.uint8)
+        cv2.circle(disc, (col, row), radius, 1, thickness=-1)
+        assert np.array_equal(smap.visited_mask(), disc.astype(bool)), (row, col)
+        assert np.array_equal(smap.grid[EXPLORED] > 0.5, disc.astype(bool))
+
+
 def test_visited_copy_and_fuse(cfg, intr):
     a = SemanticMap(cfg)
     a.mark_visited((1.0, -1.0, 0.0))

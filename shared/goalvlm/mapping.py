@@ -164,11 +164,15 @@ class SemanticMap:
         x, y, _ = check_pose(pose)
         row, col = self.frame.world_to_cell(x, y)
         radius = max(0, int(round(self.cfg.planning.agent_radius_m / self.frame.resolution_m)))
-        footprint = np.zeros(self.frame.shape, dtype=np.uint8)
-        cv2.circle(footprint, (int(col), int(row)), radius, 1, thickness=-1)
+        # the disc is drawn in the square around it only: the same cells as on the whole map, at a fraction of it
+        r0, r1, c0, c1 = agent_window(self.frame, x, y, radius)
+        if r0 == r1:
+            return
+        footprint = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
+        cv2.circle(footprint, (int(col) - c0, int(row) - r0), radius, 1, thickness=-1)
         hit = footprint.astype(bool)
-        self.grid[VISITED][hit] = 1.0
-        self.grid[EXPLORED][hit] = 1.0
+        self.grid[VISITED, r0:r1, c0:c1][hit] = 1.0
+        self.grid[EXPLORED, r0:r1, c0:c1][hit] = 1.0
 
     def fuse(self, other: SemanticMap | np.ndarray) -> None:
         """Element-wise max with another map of the same frame and channels (multi-agent fusion)."""
