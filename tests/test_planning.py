@@ -8,6 +8,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.planning import (
     Controller,
     ControlState,
+    InflatedObstacles,
     Planner,
     descend,
     dilate_mask,
@@ -15,6 +16,8 @@ from goalvlm.planning import (
     geodesic_distance,
     traversable_map,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 CFG = GoalVLMConfig()
 RES = CFG.mapping.resolution_m
@@ -477,3 +480,30 @@ def test_dilate_mask_equals_a_whole_map_dilation():
     with pytest.raises(ValueError, match="bool"):
         dilate_mask(np.zeros((3, 3), np.uint8), disk_kernel(1))
 
+
+@settings(derandomize=True, max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 59), st.integers(0, 69), st.integers(1, 12),
+                          st.integers(1, 12)), min_size=1, max_size=10), st.integers(0, 5))
+def test_inflated_obstacles_kept_from_call_to_call_equal_a_fresh_dilation(changes, radius):
+    kernel = disk_kernel(radius)
+    inflate = InflatedObstacles(kernel)
+    blocked = np.zeros((60, 70), bool)
+    for add, r, c, h, w in changes:
+        blocked[r : r + h, c : c + w] = add  # walls appear, and bump marks are cleared
+        assert np.array_equal(inflate(blocked), dilate_mask(blocked, kernel))
+
+
+def test_a_planner_map_kept_across_steps_is_the_traversable_map_of_each_step():
+    planner = Planner(CFG, (60, 60))
+    obstacle, visited, collision = np.zeros((60, 60), bool), np.zeros((60, 60), bool), np.zeros((60, 60), bool)
+    for step in range(6):
+        obstacle[10 + 5 * step, 5:40] = True
+        collision[step * 9, 59 - step] = step % 2 == 0
+        visited[30, 30 + step] = True
+        want = traversable_map(obstacle, visited, CFG.planning.agent_radius_m, CFG.mapping.resolution_m, collision)
+        assert np.array_equal(planner.traversable(obstacle, visited, collision), want)
+    planner.planning.agent_radius_m = 0.5  # a new radius: a new inflation, not the kept one
+    want = traversable_map(obstacle, visited, 0.5, CFG.mapping.resolution_m, collision)
+    assert np.array_equal(planner.traversable(obstacle, visited, collision), want)
+    with pytest.raises(ValueError, match="inflation kernel"):
+        traversable_map(obstacle, visited, 0.5, CFG.mapping.resolution_m, inflate=InflatedObstacles(disk_kernel(1)))

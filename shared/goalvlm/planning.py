@@ -77,6 +77,38 @@ def dilate_mask(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     return out
 
 
+class InflatedObstacles:
+    """``dilate_mask(blocked, kernel)`` of a map that changes a little at a time: each call dilates only the
+    cells within the kernel's reach of what changed since the previous call, and keeps the rest."""
+
+    def __init__(self, kernel: np.ndarray) -> None:
+        self.kernel = kernel
+        self._blocked: np.ndarray | None = None
+        self._inflated: np.ndarray | None = None
+
+    def __call__(self, blocked: np.ndarray) -> np.ndarray:
+        """The inflated map (read-only: the next call updates it in place)."""
+        if self._blocked is None or self._blocked.shape != blocked.shape:
+            inflated = dilate_mask(blocked, self.kernel)
+        else:
+            inflated = self._inflated
+            x, y, w, h = cv2.boundingRect((blocked ^ self._blocked).view(np.uint8))
+            if w and h:
+                reach_r, reach_c = self.kernel.shape[0] // 2, self.kernel.shape[1] // 2
+                rows, cols = blocked.shape
+                r0, r1 = max(y - reach_r, 0), min(y + h + reach_r, rows)
+                c0, c1 = max(x - reach_c, 0), min(x + w + reach_c, cols)
+                # the cells of [r0:r1, c0:c1] see at most one reach further: dilate that crop, keep its middle
+                g0, g1 = max(r0 - reach_r, 0), min(r1 + reach_r, rows)
+                h0, h1 = max(c0 - reach_c, 0), min(c1 + reach_c, cols)
+                inflated.setflags(write=True)
+                crop = dilate_mask(np.ascontiguousarray(blocked[g0:g1, h0:h1]), self.kernel)
+                inflated[r0:r1, c0:c1] = crop[r0 - g0 : r1 - g0, c0 - h0 : c1 - h0]
+        inflated.setflags(write=False)
+        self._blocked, self._inflated = blocked.copy(), inflated
+        return inflated
+
+
 def agent_radius_cells(agent_radius_m: float, resolution_m: float) -> int:
     if resolution_m <= 0:
         raise ValueError(f"resolution must be positive, got {resolution_m}")
@@ -89,16 +121,21 @@ def traversable_map(
     agent_radius_m: float,
     resolution_m: float,
     collision: np.ndarray | None = None,
+    inflate: InflatedObstacles | None = None,
 ) -> np.ndarray:
     """Cells the agent centre may occupy: not within ``agent_radius_m`` of an obstacle, or already visited.
 
     Unknown cells count as traversable (optimistic planning towards frontiers). Cells the controller
     marked as blocked after a collision (``collision``) are obstacles too, and are dilated the same way;
-    visited cells stay free because the agent has demonstrably stood there.
+    visited cells stay free because the agent has demonstrably stood there. ``inflate``: an
+    ``InflatedObstacles`` kept from call to call (its kernel the agent radius's disk), to redo only what changed.
     """
     obstacle = _check_grid("obstacle", obstacle)
+    kernel = disk_kernel(agent_radius_cells(agent_radius_m, resolution_m))
+    if inflate is not None and not np.array_equal(inflate.kernel, kernel):
+        raise ValueError(f"the inflation kernel is {inflate.kernel.shape}, the agent radius needs {kernel.shape}")
     blocked = obstacle if collision is None else obstacle | _check_grid("collision", collision, obstacle.shape)
-    traversable = ~dilate_mask(blocked, disk_kernel(agent_radius_cells(agent_radius_m, resolution_m)))
+    traversable = ~(dilate_mask(blocked, kernel) if inflate is None else inflate(blocked))
     if visited is not None:
         traversable |= _check_grid("visited", visited, obstacle.shape)
     return traversable
@@ -238,6 +275,7 @@ class Planner:
         self._detour_confirmed: bytes | None = None  # the goal whose windowed detour a full march confirmed
         self._route_hint: tuple[bytes, Window] | None = None  # (goal, bounding box of its full-map route)
         self.fmm_calls = 0
+        self._inflate: InflatedObstacles | None = None
 
     def reset(self) -> None:
         self._cache = None
@@ -262,7 +300,11 @@ class Planner:
     def traversable(
         self, obstacle: np.ndarray, visited: np.ndarray | None, collision: np.ndarray | None = None
     ) -> np.ndarray:
-        return traversable_map(obstacle, visited, self.planning.agent_radius_m, self.resolution_m, collision)
+        kernel = disk_kernel(agent_radius_cells(self.planning.agent_radius_m, self.resolution_m))
+        if self._inflate is None or not np.array_equal(self._inflate.kernel, kernel):
+            self._inflate = InflatedObstacles(kernel)
+        return traversable_map(obstacle, visited, self.planning.agent_radius_m, self.resolution_m, collision,
+                               self._inflate)
 
     def _window_for(self, agent: tuple[int, int], goal: np.ndarray) -> Window:
         h, w = self.shape

@@ -17,7 +17,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.frontiers import Frontier, FrontierTracker
 from goalvlm.geometry import MapFrame
 from goalvlm.mapping import EXPLORED, OBSTACLE
-from goalvlm.planning import Controller, Planner, traversable_map
+from goalvlm.planning import Controller, InflatedObstacles, Planner, agent_radius_cells, disk_kernel, traversable_map
 
 # a frontier whose unknown cells within this many cells of its waypoint got explored is no longer worth it
 STILL_FRONTIER_CELLS = 6
@@ -43,6 +43,8 @@ class Explore:
         # one per map the frontiers are read from: each recomputes only where its map changed since last time
         self.frontiers = FrontierTracker()
         self.close_frontiers = FrontierTracker()
+        self.inflate = InflatedObstacles(disk_kernel(agent_radius_cells(cfg.planning.agent_radius_m,
+                                                                        frame.resolution_m)))
 
     def reset(self) -> None:
         self.target = None
@@ -100,7 +102,7 @@ class Explore:
         obstacle = fused[OBSTACLE] > 0.5
         explored = fused[EXPLORED] > 0.5
         trav = traversable_map(obstacle, visited, self.cfg.planning.agent_radius_m, self.frame.resolution_m,
-                               self.controller.collision)
+                               self.controller.collision, self.inflate)
         trav[cell] = True
         # the trackers march the agent's distance field over the explored box only (fast); the
         # blacklist is dropped before any K cut (cutting first would hand out fewer than K)
