@@ -64,7 +64,7 @@ from goalvlm.messages import (
     Observation,
     Task,
 )
-from goalvlm.planning import body_kernel
+from goalvlm.planning import IncrementalDilation, body_kernel
 from goalvlm.runtime.exchange import (
     agent_orders,
     held_frontiers,
@@ -104,6 +104,7 @@ class AgentService:
         self.frame = MapFrame.from_config(cfg.mapping)
         self.res = self.frame.resolution_m
         self.body = body_kernel(cfg)
+        self.bodies = IncrementalDilation(self.body)
         self.cond = threading.Condition()
         self.fused: FusedMap | None = None
         self.assignments: list[tuple[int, Assignment]] = []  # (arrival number, message), the latest few
@@ -287,7 +288,7 @@ class AgentService:
             team = bool(self.teammate_trail.any())
         bodies = None
         if team:
-            view, bodies = clear_bodies(view, trail, self.body)
+            view, bodies = clear_bodies(view, trail, self.body, self.bodies)
         p.see_team(trail, close, bodies)
         return view
 

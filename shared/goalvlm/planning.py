@@ -77,9 +77,10 @@ def dilate_mask(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     return out
 
 
-class InflatedObstacles:
-    """``dilate_mask(blocked, kernel)`` of a map that changes a little at a time: each call dilates only the
-    cells within the kernel's reach of what changed since the previous call, and keeps the rest."""
+class IncrementalDilation:
+    """``dilate_mask(mask, kernel)`` of a mask that changes a little at a time (obstacles, a trail, bump
+    marks): each call dilates only the cells within the kernel's reach of what changed since the previous
+    call, and keeps the rest."""
 
     def __init__(self, kernel: np.ndarray) -> None:
         self.kernel = kernel
@@ -87,7 +88,7 @@ class InflatedObstacles:
         self._inflated: np.ndarray | None = None
 
     def __call__(self, blocked: np.ndarray) -> np.ndarray:
-        """The inflated map (read-only: the next call updates it in place)."""
+        """The dilated mask (read-only: the next call updates it in place)."""
         if self._blocked is None or self._blocked.shape != blocked.shape:
             inflated = dilate_mask(blocked, self.kernel)
         else:
@@ -121,14 +122,14 @@ def traversable_map(
     agent_radius_m: float,
     resolution_m: float,
     collision: np.ndarray | None = None,
-    inflate: InflatedObstacles | None = None,
+    inflate: IncrementalDilation | None = None,
 ) -> np.ndarray:
     """Cells the agent centre may occupy: not within ``agent_radius_m`` of an obstacle, or already visited.
 
     Unknown cells count as traversable (optimistic planning towards frontiers). Cells the controller
     marked as blocked after a collision (``collision``) are obstacles too, and are dilated the same way;
     visited cells stay free because the agent has demonstrably stood there. ``inflate``: an
-    ``InflatedObstacles`` kept from call to call (its kernel the agent radius's disk), to redo only what changed.
+    ``IncrementalDilation`` kept from call to call (its kernel the agent radius's disk), to redo only what changed.
     """
     obstacle = _check_grid("obstacle", obstacle)
     kernel = disk_kernel(agent_radius_cells(agent_radius_m, resolution_m))
@@ -275,7 +276,7 @@ class Planner:
         self._detour_confirmed: bytes | None = None  # the goal whose windowed detour a full march confirmed
         self._route_hint: tuple[bytes, Window] | None = None  # (goal, bounding box of its full-map route)
         self.fmm_calls = 0
-        self._inflate: InflatedObstacles | None = None
+        self._inflate: IncrementalDilation | None = None
 
     def reset(self) -> None:
         self._cache = None
@@ -302,7 +303,7 @@ class Planner:
     ) -> np.ndarray:
         kernel = disk_kernel(agent_radius_cells(self.planning.agent_radius_m, self.resolution_m))
         if self._inflate is None or not np.array_equal(self._inflate.kernel, kernel):
-            self._inflate = InflatedObstacles(kernel)
+            self._inflate = IncrementalDilation(kernel)
         return traversable_map(obstacle, visited, self.planning.agent_radius_m, self.resolution_m, collision,
                                self._inflate)
 
@@ -653,6 +654,7 @@ __all__ = [
     "ControlState",
     "Controller",
     "ControllerStatus",
+    "IncrementalDilation",
     "PlanResult",
     "Planner",
     "agent_radius_cells",

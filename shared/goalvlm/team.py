@@ -32,7 +32,7 @@ from goalvlm.geometry import MapFrame
 from goalvlm.goal_projector import ConfirmedGoal
 from goalvlm.mapping import OBSTACLE
 from goalvlm.memory import MemoryEntry, MemoryOp, ObjectMemory
-from goalvlm.planning import body_kernel, dilate_mask
+from goalvlm.planning import IncrementalDilation, body_kernel, dilate_mask
 
 
 @dataclass(frozen=True)
@@ -127,11 +127,15 @@ def decide(claims: list[AgentClaims], frame: MapFrame, rules: CoordinationConfig
                         hold_memory=frozenset(hold_memory), teammates_exhausted=out)
 
 
-def clear_bodies(grid: np.ndarray, trail: np.ndarray, body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def clear_bodies(grid: np.ndarray, trail: np.ndarray, body: np.ndarray,
+                 dilate: IncrementalDilation | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The team's planning map and where agents' bodies have been: agents see each other and map each other's
     bodies as obstacles, and nothing static can stand within an agent radius of where an agent's centre has
-    been, so those cells are cleared (on a copy)."""
-    bodies = dilate_mask(trail, body)
+    been, so those cells are cleared (on a copy). ``dilate``: an ``IncrementalDilation`` by ``body`` kept
+    from step to step."""
+    if dilate is not None and not np.array_equal(dilate.kernel, body):
+        raise ValueError(f"the dilation kernel is {dilate.kernel.shape}, the body is {body.shape}")
+    bodies = dilate_mask(trail, body) if dilate is None else dilate(trail)
     cleared = grid.copy()
     cleared[OBSTACLE][bodies] = 0.0
     return cleared, bodies
@@ -186,6 +190,7 @@ class Team:
         self.memory = memory  # the team memory; each agent works on its own replica of it
         self.fused: np.ndarray | None = None
         self._body_kernel = body_kernel(agents[0].cfg)
+        self._bodies = IncrementalDilation(self._body_kernel)
 
     def start_subtask(self, goal_text: str) -> None:
         for a in self.agents:
@@ -202,7 +207,7 @@ class Team:
         trail = np.logical_or.reduce([a.trail for a in self.agents])
         bodies = None
         if len(self.agents) > 1:
-            self.fused, bodies = clear_bodies(self.fused, trail, self._body_kernel)
+            self.fused, bodies = clear_bodies(self.fused, trail, self._body_kernel, self._bodies)
         close = np.logical_or.reduce([a.close_seen for a in self.agents])
         first = self.agents[0]
         entries = {} if self.memory is None else self.memory.by_id()

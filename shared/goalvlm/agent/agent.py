@@ -34,7 +34,7 @@ from goalvlm.goal_projector import ConfirmedGoal, GoalProjector
 from goalvlm.mapping import OBSTACLE, SemanticMap
 from goalvlm.memory import MemoryEntry, ObjectMemory
 from goalvlm.perception import Detector, Reasoner
-from goalvlm.planning import Controller, Planner, body_kernel, dilate_mask
+from goalvlm.planning import Controller, IncrementalDilation, Planner, body_kernel
 from goalvlm.team import AgentClaims, AgentOrders
 from goalvlm.value_map import ValueMap
 
@@ -96,6 +96,10 @@ class NavigationAgent:
         self._team_close_seen: np.ndarray | None = None
         self._team_bodies: np.ndarray | None = None
         self._body_kernel = body_kernel(cfg)
+        # the trail and the bump marks change by a few cells a step: their dilations are kept and updated there
+        self._grown_trail = IncrementalDilation(_TRAIL_KERNEL)
+        self._near_bump = IncrementalDilation(_BUMP_KERNEL)
+        self._trail_bodies = IncrementalDilation(self._body_kernel)
 
     # ------------------------------------------------------------------ what it claims (read-only)
     @property
@@ -279,9 +283,9 @@ class NavigationAgent:
         """Where agents' centres have been, grown by 2 cells so an agent is never boxed in by the inflation
         of its own collision marks (those start ~4 cells ahead, so they still block the way forward)."""
         trail = self.trail if self._team_trail is None else self._team_trail
-        grown = dilate_mask(trail, _TRAIL_KERNEL)
+        grown = self._grown_trail(trail)
         # a bump is newer evidence than having stood nearby: never force cells next to a collision mark free
-        near_bump = dilate_mask(self.controller.collision, _BUMP_KERNEL)
+        near_bump = self._near_bump(self.controller.collision)
         return (grown & ~near_bump) | trail
 
     def sight_blockers(self, tall: np.ndarray) -> np.ndarray:
@@ -292,5 +296,5 @@ class NavigationAgent:
             return tall
         bodies = self._team_bodies
         if bodies is None:
-            bodies = dilate_mask(self.trail if self._team_trail is None else self._team_trail, self._body_kernel)
+            bodies = self._trail_bodies(self.trail if self._team_trail is None else self._team_trail)
         return tall & ~bodies

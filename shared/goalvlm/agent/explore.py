@@ -17,7 +17,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.frontiers import Frontier, FrontierTracker
 from goalvlm.geometry import MapFrame
 from goalvlm.mapping import EXPLORED, OBSTACLE
-from goalvlm.planning import Controller, InflatedObstacles, Planner, agent_radius_cells, disk_kernel, traversable_map
+from goalvlm.planning import Controller, IncrementalDilation, Planner, agent_radius_cells, disk_kernel, traversable_map
 
 # a frontier whose unknown cells within this many cells of its waypoint got explored is no longer worth it
 STILL_FRONTIER_CELLS = 6
@@ -43,7 +43,7 @@ class Explore:
         # one per map the frontiers are read from: each recomputes only where its map changed since last time
         self.frontiers = FrontierTracker()
         self.close_frontiers = FrontierTracker()
-        self.inflate = InflatedObstacles(disk_kernel(agent_radius_cells(cfg.planning.agent_radius_m,
+        self.inflate = IncrementalDilation(disk_kernel(agent_radius_cells(cfg.planning.agent_radius_m,
                                                                         frame.resolution_m)))
 
     def reset(self) -> None:
