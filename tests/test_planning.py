@@ -8,7 +8,7 @@ from goalvlm.config import GoalVLMConfig
 from goalvlm.planning import (
     Controller,
     ControlState,
-    InflatedObstacles,
+    IncrementalDilation,
     Planner,
     descend,
     dilate_mask,
@@ -486,7 +486,7 @@ def test_dilate_mask_equals_a_whole_map_dilation():
                           st.integers(1, 12)), min_size=1, max_size=10), st.integers(0, 5))
 def test_inflated_obstacles_kept_from_call_to_call_equal_a_fresh_dilation(changes, radius):
     kernel = disk_kernel(radius)
-    inflate = InflatedObstacles(kernel)
+    inflate = IncrementalDilation(kernel)
     blocked = np.zeros((60, 70), bool)
     for add, r, c, h, w in changes:
         blocked[r : r + h, c : c + w] = add  # walls appear, and bump marks are cleared
@@ -506,4 +506,4 @@ def test_a_planner_map_kept_across_steps_is_the_traversable_map_of_each_step():
     want = traversable_map(obstacle, visited, 0.5, CFG.mapping.resolution_m, collision)
     assert np.array_equal(planner.traversable(obstacle, visited, collision), want)
     with pytest.raises(ValueError, match="inflation kernel"):
-        traversable_map(obstacle, visited, 0.5, CFG.mapping.resolution_m, inflate=InflatedObstacles(disk_kernel(1)))
+        traversable_map(obstacle, visited, 0.5, CFG.mapping.resolution_m, inflate=IncrementalDilation(disk_kernel(1)))
