@@ -14,10 +14,10 @@ from goalvlm.agent.skills import StepContext, Tick, running
 from goalvlm.agent.state import AgentState, Mode
 from goalvlm.allocation import Proposal, same_frontier
 from goalvlm.config import GoalVLMConfig
-from goalvlm.frontiers import Frontier, extract_frontiers
+from goalvlm.frontiers import Frontier, FrontierTracker
 from goalvlm.geometry import MapFrame
 from goalvlm.mapping import EXPLORED, OBSTACLE
-from goalvlm.planning import Controller, Planner, traversable_map
+from goalvlm.planning import Controller, IncrementalDilation, Planner, agent_radius_cells, disk_kernel, traversable_map
 
 # a frontier whose unknown cells within this many cells of its waypoint got explored is no longer worth it
 STILL_FRONTIER_CELLS = 6
@@ -40,6 +40,11 @@ class Explore:
         self.exhausted = False  # no frontier, no goal: this agent has nothing left to do
         self.last_proposal: Proposal | None = None
         self.fused: np.ndarray | None = None  # the map of the last proposal
+        # one per map the frontiers are read from: each recomputes only where its map changed since last time
+        self.frontiers = FrontierTracker()
+        self.close_frontiers = FrontierTracker()
+        self.inflate = IncrementalDilation(disk_kernel(agent_radius_cells(cfg.planning.agent_radius_m,
+                                                                        frame.resolution_m)))
 
     def reset(self) -> None:
         self.target = None
@@ -97,16 +102,17 @@ class Explore:
         obstacle = fused[OBSTACLE] > 0.5
         explored = fused[EXPLORED] > 0.5
         trav = traversable_map(obstacle, visited, self.cfg.planning.agent_radius_m, self.frame.resolution_m,
-                               self.controller.collision)
+                               self.controller.collision, self.inflate)
         trav[cell] = True
-        # extract_frontiers marches the agent's distance field over the explored box only (fast); the
+        # the trackers march the agent's distance field over the explored box only (fast); the
         # blacklist is dropped before any K cut (cutting first would hand out fewer than K)
-        frontiers = self._offered(extract_frontiers(obstacle, explored, cell, self.cfg.frontiers, trav, None,
-                                                    self.frame.resolution_m, max_candidates=0))
+        frontiers = self._offered(self.frontiers.extract(obstacle, explored, cell, self.cfg.frontiers, trav, None,
+                                                         self.frame.resolution_m, max_candidates=0))
         if not frontiers:
             # the map has no frontier left but the goal was not found: cover what was only seen from afar
-            frontiers = self._offered(extract_frontiers(obstacle, close_seen & explored, cell, self.cfg.frontiers,
-                                                        trav, None, self.frame.resolution_m, max_candidates=0))
+            frontiers = self._offered(self.close_frontiers.extract(obstacle, close_seen & explored, cell,
+                                                                   self.cfg.frontiers, trav, None,
+                                                                   self.frame.resolution_m, max_candidates=0))
         return frontiers
 
     def _offered(self, ranked: list[Frontier]) -> list[Frontier]:
