@@ -211,3 +211,20 @@ def test_an_agent_added_later_is_seen_blocks_and_acts(scene, nav):
     with pytest.raises(ValueError):
         w2.add_agent((1.95, 0.5, 0.0))  # inside the wall clearance
     assert w2.num_agents == 2
+
+
+def test_a_team_of_eight_that_does_not_fit_beside_the_first_agent_is_placed_a_little_farther():
+    """Val episode 103 starts in a narrow place: eight agents do not fit within 1 m of the first, so the circle
+    widens (and the first agents stay those of the smaller teams' episode)."""
+    from goalvlm.sim.episodes import generate_episode
+    from goalvlm.sim.world import MAX_SPREAD_FACTOR
+
+    eight = generate_episode("val", 103, num_agents=8)
+    two = generate_episode("val", 103, num_agents=2)
+    x0, y0, _ = eight.start_poses[0]
+    spread = max(math.hypot(x - x0, y - y0) for x, y, _ in eight.start_poses)
+    assert len(eight.start_poses) == 8 and eight.start_poses[:2] == two.start_poses
+    assert 1.0 < spread <= MAX_SPREAD_FACTOR * 1.0
+    gaps = [math.hypot(a[0] - b[0], a[1] - b[1]) for i, a in enumerate(eight.start_poses)
+            for b in eight.start_poses[i + 1:]]
+    assert min(gaps) >= 2 * 0.17 + 0.05 - 1e-9  # two bodies (radius 0.17 m) and 5 cm apart

@@ -83,6 +83,9 @@ class AgentState:
         return (self.x, self.y, self.theta)
 
 
+MAX_SPREAD_FACTOR = 4  # teammates that do not fit within spread_m of the first agent go up to 4 x as far
+
+
 def place_agents(nav: NavigationGrid, num_agents: int, rng: np.random.Generator, spread_m: float = 1.0,
                  component: int | None = None, max_tries: int = 200) -> list[tuple[float, float, float]]:
     """Start poses for ``num_agents`` near each other: all on navigable cells of one connected component
@@ -106,14 +109,18 @@ def add_teammates(nav: NavigationGrid, poses: Sequence[tuple[float, float, float
                   rng: np.random.Generator, spread_m: float = 1.0,
                   max_tries: int = 2000) -> list[tuple[float, float, float]]:
     """``poses`` and more agents placed as ``place_agents`` places them (within ``spread_m`` of the first
-    pose, on its connected component), up to ``num_agents`` in all; the given poses are kept as they are."""
+    pose, on its connected component), up to ``num_agents`` in all; the given poses are kept as they are.
+    Where a large team does not fit that close (a narrow hallway), the circle widens by ``spread_m`` at a
+    time, up to ``MAX_SPREAD_FACTOR`` times it."""
     if not poses:
         raise ValueError("need the first agent's pose to place teammates around")
     comp = nav.component_at(poses[0][0], poses[0][1])
-    out = _place_teammates(nav, list(poses), num_agents, rng, spread_m, comp, max_tries)
-    if len(out) < num_agents:
-        raise ValueError(f"could not place {num_agents} agents within {spread_m} m of each other")
-    return _as_poses(out)
+    out = list(poses)
+    for k in range(1, MAX_SPREAD_FACTOR + 1):
+        out = _place_teammates(nav, out, num_agents, rng, spread_m * k, comp, max_tries)
+        if len(out) >= num_agents:
+            return _as_poses(out)
+    raise ValueError(f"could not place {num_agents} agents within {spread_m * MAX_SPREAD_FACTOR} m of each other")
 
 
 def _as_poses(poses: list) -> list[tuple[float, float, float]]:
